@@ -1,0 +1,168 @@
+"""The DBC is the only wire contract: loading it, its E2E layout and the bus load it implies.
+
+Nothing else in the project writes a frame ID, a scale or an offset; everything is read from
+``dbc/abs_bench.dbc`` through this module.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import cantools
+from cantools.database.can import Database, Message
+
+from .errors import DbcError
+
+DBC_ENV = "ABS_BENCH_DBC"
+_DEFAULT_DBC = Path(__file__).resolve().parent.parent / "dbc" / "abs_bench.dbc"
+
+# Message names the bench relies on; the DBC decides their IDs, layout and cycle times.
+BENCH_CTRL = "ABS_BenchCtrl"
+WHEEL_SPEED = "ABS_WheelSpeed"
+LONG_ACCEL = "ABS_LongAccel"
+BRAKE_CMD = "ABS_BrakeCmd"
+ECU_ESTIMATE = "ABS_EcuEstimate"
+PLANT_TRUTH = "ABS_PlantTruth"
+ECU_STATUS = "ABS_EcuStatus"
+REQUIRED = (BENCH_CTRL, WHEEL_SPEED, LONG_ACCEL, BRAKE_CMD, ECU_ESTIMATE, PLANT_TRUTH, ECU_STATUS)
+
+
+def dbc_path() -> Path:
+    """The DBC in use: ``$ABS_BENCH_DBC`` if set, else the project's ``dbc/abs_bench.dbc``."""
+    return Path(os.environ.get(DBC_ENV, _DEFAULT_DBC))
+
+
+@functools.lru_cache(maxsize=8)
+def _load(path: str) -> Database:
+    p = Path(path)
+    if not p.is_file():
+        raise DbcError(f"DBC file not found: {p} (set {DBC_ENV} to point at it)")
+    try:
+        db = cantools.database.load_file(str(p), database_format="dbc", strict=True)
+    except Exception as e:  # cantools raises several unrelated types for a bad file
+        raise DbcError(f"cannot load DBC {p}: {e}") from e
+    if not isinstance(db, Database):
+        raise DbcError(f"{p} is not a CAN database")
+    missing = [n for n in REQUIRED if n not in {m.name for m in db.messages}]
+    if missing:
+        raise DbcError(f"DBC {p} lacks the messages {', '.join(missing)}")
+    return db
+
+
+def load_database(path: str | Path | None = None) -> Database:
+    """Load (and cache) the bench DBC."""
+    return _load(str(path if path is not None else dbc_path()))
+
+
+def attribute(msg: Message, name: str, default: object = None) -> object:
+    """A message-level DBC attribute, falling back to the DBC's declared default."""
+    if msg.dbc is None:
+        return default
+    attr = msg.dbc.attributes.get(name)
+    if attr is not None:
+        return attr.value
+    return default
+
+
+def e2e_data_id_base(msg: Message) -> int | None:
+    """Base data ID when the message is E2E profile 2 protected, else None.
+
+    Profile 2 picks the data ID from a 16-entry list by the alive counter; the DBC stores only
+    the base and the list is ``(base + counter) % 256`` (documented in the DBC comment).
+    """
+    if attribute(msg, "E2EProfile", "") != "P02":
+        return None
+    base = attribute(msg, "E2EDataID", 0)
+    assert isinstance(base, int)
+    return base
+
+
+def cycle_time_s(msg: Message) -> float:
+    """The message's ``GenMsgCycleTime`` in seconds; raises when the DBC gives none."""
+    if not msg.cycle_time:
+        raise DbcError(f"{msg.name} has no GenMsgCycleTime in the DBC")
+    return msg.cycle_time / 1000.0
+
+
+def only_with(msg: Message) -> str:
+    """The strategy a simulation-only message is limited to ('' = always sent)."""
+    v = attribute(msg, "AbsBenchOnlyWith", "")
+    return str(v or "")
+
+
+def frame_bits_worst(dlc: int, extended: bool = False) -> int:
+    """Classical CAN frame length with worst-case bit stuffing (SPEC 7): 55 + 10n bits (11-bit ID)."""
+    return (80 if extended else 55) + 10 * dlc
+
+
+def frame_bits_nominal(dlc: int, extended: bool = False) -> int:
+    """Classical CAN frame length without stuffing: 47 + 8n bits (11-bit ID)."""
+    return (67 if extended else 47) + 8 * dlc
+
+
+@dataclass(frozen=True)
+class BusLoadRow:
+    name: str
+    frame_id: int
+    dlc: int
+    cycle_ms: float
+    bits_worst: int
+    load_pct: float
+    counted: bool
+
+
+@dataclass(frozen=True)
+class BusLoad:
+    """Bus load predicted from the DBC's cycle times, worst-case stuffing."""
+
+    bitrate: int
+    strategy: str
+    rows: tuple[BusLoadRow, ...]
+
+    @property
+    def total_pct(self) -> float:
+        return sum(r.load_pct for r in self.rows if r.counted)
+
+    def table(self) -> str:
+        lines = [
+            f"Bus load predicted from the DBC at {self.bitrate / 1000:.0f} kbit/s, "
+            f"worst-case bit stuffing, strategy {self.strategy}:",
+            f"  {'message':<18} {'id':>6} {'dlc':>3} {'cycle':>8} {'bits':>5} {'load':>7}",
+        ]
+        for r in self.rows:
+            mark = "" if r.counted else "  (not sent with this strategy)"
+            lines.append(
+                f"  {r.name:<18} 0x{r.frame_id:03X} {r.dlc:>3} {r.cycle_ms:>6.0f}ms "
+                f"{r.bits_worst:>5} {r.load_pct:>6.2f}%{mark}"
+            )
+        lines.append(f"  {'total':<18} {'':>6} {'':>3} {'':>8} {'':>5} {self.total_pct:>6.2f}%")
+        return "\n".join(lines)
+
+
+def predicted_bus_load(
+    db: Database | None = None, bitrate: int = 500_000, strategy: str = "ukf", cycle_scale: float = 1.0
+) -> BusLoad:
+    """Load of every cyclic message at its DBC cycle time.
+
+    ``cycle_scale`` stretches the 1 ms loop messages' cycle (e.g. 2.0 for a 500 Hz loop).
+    Simulation-only messages count only with the strategy that needs them.
+    """
+    db = db or load_database()
+    rows = []
+    for m in sorted(db.messages, key=lambda m: m.frame_id):
+        cyc = cycle_time_s(m) * 1000.0
+        if cyc <= 1.0:
+            cyc *= cycle_scale
+        bits = frame_bits_worst(m.length, m.is_extended_frame)
+        limited = only_with(m)
+        rows.append(
+            BusLoadRow(
+                m.name, m.frame_id, m.length, cyc, bits,
+                100.0 * bits / (cyc / 1000.0) / bitrate,
+                counted=(limited == "" or limited == strategy),
+            )
+        )
+    return BusLoad(bitrate, strategy, tuple(rows))
