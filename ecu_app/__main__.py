@@ -1,0 +1,3 @@
+from abs_bench.cli import entry
+
+entry("ecu")

@@ -1,0 +1,167 @@
+"""The ECU's application logic without a bus: observer + strategy + slip controller.
+
+It knows only what a real ECU would: the decoded sensor values, its own commands and its own
+parameters. The oracle strategy additionally reads the simulation-only truth frame, which is the
+point of the oracle. The runner (``ecu_app.node``) owns the bus and the clock; replay drives this
+class directly from a trace.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from abs_bench.errors import ConfigError, ObserverDivergedError
+from abs_bench.params import ControllerParams, ObserverParams
+
+from .controller import SlipController, reference_slip
+from .ukf import ConstrainedUKF
+
+STRATEGIES = ("ukf", "oracle", "locked", "vref")
+
+
+class EcuState(enum.IntEnum):
+    """Values of BrakeCmd_Status in the DBC."""
+
+    STANDBY = 0
+    DRIVER_BRAKE = 1
+    ABS_CONTROL = 2
+    FAILSAFE_TIMEOUT = 3
+    FAILSAFE_INVALID = 4
+    RECOVERING = 5
+    FINISHED = 6
+    ERROR = 7
+
+
+@dataclass(frozen=True)
+class CycleInput:
+    """What one ECU cycle gets from the bus; None where a value is missing or invalid."""
+
+    omega_meas: float | None
+    a_meas: float | None
+    true_v_x: float | None = None
+    true_theta: float | None = None
+
+
+@dataclass(frozen=True)
+class CycleOutput:
+    torque_Nm: float
+    abs_active: bool
+    status: EcuState
+    v_x_hat: float
+    theta_hat: float
+    sigma0_hat: float
+    slip: float
+    lambda_d: float
+    coasting: bool
+    omega_hat: float
+    a_hat: float
+    z_hat: float
+
+
+class EcuCore:
+    """One manoeuvre's worth of ECU state; ``start()`` makes it fresh for the next."""
+
+    def __init__(
+        self,
+        strategy: str = "ukf",
+        observer: ObserverParams | None = None,
+        controller: ControllerParams | None = None,
+        quantisation_var: tuple[float, float] = (0.0, 0.0),
+        torque_lsb: float = 1.0,
+    ) -> None:
+        if strategy not in STRATEGIES:
+            raise ConfigError(f"unknown strategy {strategy!r}; choose from {', '.join(STRATEGIES)}")
+        self.strategy = strategy
+        self.op = observer or ObserverParams()
+        self.cp = controller or ControllerParams(dt_s=self.op.dt_s)
+        self.ukf = ConstrainedUKF(self.op, quantisation_var=quantisation_var)
+        self.ctrl = SlipController(self.cp, self.op.actuator, self.op.vehicle)
+        self.torque_lsb = torque_lsb
+        self.start()
+
+    def start(self) -> None:
+        self.k = 0
+        self.started = False
+        self.last_torque = 0.0
+        self.ctrl.reset()
+        self.v_ref = 0.0
+        self.omega_filt = 0.0
+        self.last_omega = 0.0
+        self.last_a = 0.0
+
+    @property
+    def t_s(self) -> float:
+        return self.k * self.op.dt_s
+
+    def cycle(self, inp: CycleInput, allow_abs: bool = True) -> CycleOutput:
+        """One cycle: observer predict/update with last cycle's torque, then control."""
+        vp = self.op.vehicle
+        y = None
+        if inp.omega_meas is not None and inp.a_meas is not None:
+            y = (inp.omega_meas, inp.a_meas)
+            self.last_omega, self.last_a = y
+        if not self.started:
+            if y is None:
+                raise ConfigError("the first ECU cycle needs both sensor values")
+            # rolling freely at the start, so r*omega is the best speed guess there is
+            self.ukf.reset(y[0], y[1], vp.r_m * y[0])
+            self.started = True
+            self.v_ref = vp.r_m * y[0]
+            self.omega_filt = y[0]
+            coasting = False
+        else:
+            try:
+                self.ukf.step(self.last_torque, y)
+            except ObserverDivergedError:
+                raise
+            coasting = y is None
+        x = self.ukf.x
+        omega_hat, v_hat, a_hat, z_hat, theta_hat, sigma0_hat = (float(v) for v in x)
+
+        lambda_d = reference_slip(theta_hat, self.cp)
+        v_ctrl, omega_ctrl = v_hat, omega_hat
+        if self.strategy == "oracle":
+            if inp.true_v_x is None or inp.true_theta is None:
+                raise ConfigError("the oracle strategy needs the ABS_PlantTruth frame every cycle")
+            v_ctrl = inp.true_v_x
+            lambda_d = reference_slip(inp.true_theta, self.cp)
+        elif self.strategy == "vref":
+            # classic production reference speed: r*omega filtered, decay bounded by a_lim
+            a = self.op.dt_s / (self.cp.vref_filter_tau_s + self.op.dt_s)
+            self.omega_filt += a * (self.last_omega - self.omega_filt)
+            self.v_ref = max(vp.r_m * self.omega_filt, self.v_ref - self.cp.vref_a_lim_mps2 * self.op.dt_s)
+            v_ctrl, omega_ctrl = self.v_ref, self.omega_filt
+            lambda_d = self.cp.vref_lambda_d
+        out = self.ctrl.step(
+            self.t_s, omega_ctrl, v_ctrl, lambda_d, allow_abs=allow_abs and self.strategy != "locked"
+        )
+        # the command goes on the bus quantised; the observer must use what the plant gets
+        self.last_torque = round(out.torque_Nm / self.torque_lsb) * self.torque_lsb
+        if out.abs_active:
+            status = EcuState.ABS_CONTROL
+        elif self.ctrl.finished:
+            status = EcuState.FINISHED
+        else:
+            status = EcuState.DRIVER_BRAKE
+        self.k += 1
+        slip_hat = 1.0 - vp.r_m * omega_hat / max(v_hat, 0.1)
+        if not all(math.isfinite(v) for v in (v_hat, theta_hat, self.last_torque)):
+            raise ObserverDivergedError(f"non-finite estimate at ECU cycle {self.k}")
+        return CycleOutput(
+            self.last_torque,
+            out.abs_active,
+            status,
+            v_hat,
+            theta_hat,
+            sigma0_hat,
+            float(np.clip(slip_hat, 0.0, 1.0)),
+            lambda_d,
+            coasting,
+            omega_hat,
+            a_hat,
+            z_hat,
+        )

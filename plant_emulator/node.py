@@ -1,0 +1,425 @@
+"""The plant emulator on a CAN bus: handshake, lockstep or real-time loop, run folder.
+
+The bus and the clock are injected; the physics is ``PlantCore``. Lockstep advances to step
+k+1 only when the command answering step k has arrived (or a timeout passed), so a run is
+deterministic. Real time ticks on absolute 1 ms deadlines and uses the newest command, as a
+hardware rig would, counting the ticks whose answer was late or missing.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import logging
+import math
+import random
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, TextIO
+
+import can
+import numpy as np
+
+from abs_bench import __version__, dbc, metrics
+from abs_bench.bus import ResolvedBus
+from abs_bench.codec import Codec
+from abs_bench.errors import BusError, BusTimeoutError, FrameDecodeError
+from abs_bench.scenario import Scenario
+from abs_bench.trace import TraceRecorder
+
+from .core import TRUTH_COLUMNS, PlantCore
+
+log = logging.getLogger(__name__)
+
+EST_COLUMNS = (
+    "est_fresh",
+    "vx_hat_mps",
+    "theta_hat",
+    "sigma0_hat_per_m",
+    "slip_hat",
+    "lambda_d",
+    "est_coasting",
+    "abs_active",
+    "ecu_status",
+)
+STRATEGY_NAMES = ("ukf", "oracle", "locked", "vref")
+
+
+@dataclass
+class PlantOptions:
+    mode: str = "realtime"
+    wait_ecu_s: float = 30.0
+    lockstep_timeout_s: float = 1.0
+    cmd_timeout_cycles: float = 3.0
+    progress: bool = True
+    run_id: int | None = None
+
+
+@dataclass
+class _Cmd:
+    torque: float = 0.0
+    abs_active: int = 0
+    status: int = 0
+    echo: int = -1
+    k_received: int = -1
+
+
+@dataclass
+class _Timing:
+    rtt_s: list[float] = field(default_factory=list)
+    late: int = 0
+    missing: int = 0
+    fallback_cycles: int = 0
+    fallback_events: list[dict[str, float]] = field(default_factory=list)
+
+
+def _fmt(v: Any) -> str:
+    if isinstance(v, float):
+        return f"{v:.9g}"
+    return str(v)
+
+
+class PlantNode:
+    """Runs one manoeuvre of ``scenario`` against whatever ECU answers on ``bus``."""
+
+    def __init__(
+        self,
+        bus: can.BusABC,
+        resolved: ResolvedBus,
+        scenario: Scenario,
+        out_dir: Path,
+        options: PlantOptions | None = None,
+        codec: Codec | None = None,
+        clock: Callable[[], float] = time.perf_counter,
+        wall: Callable[[], float] = time.time,
+        stream: TextIO = sys.stderr,
+    ) -> None:
+        self.bus = bus
+        self.resolved = resolved
+        self.scn = scenario
+        self.out = out_dir
+        self.opt = options or PlantOptions()
+        self.codec = codec or Codec()
+        self.clock = clock
+        self.wall = wall
+        self.stream = stream
+        self.core = PlantCore(scenario)
+        self.dt = self.codec.spec(dbc.WHEEL_SPEED).cycle_s
+        self.core.dt = self.dt
+        self.own_ids = {
+            s.frame_id for s in self.codec.specs.values() if "Plant" in (s.msg.senders or [])
+        }
+        self.run_id = self.opt.run_id if self.opt.run_id is not None else random.randrange(256)
+        self.cmd = _Cmd()
+        self.timing = _Timing()
+        self.ecu_ready = False
+        self.ecu_strategy: str | None = None
+        self.est: dict[str, float] = {}
+        self.est_fresh = False
+        self.send_time: dict[int, float] = {}
+        self.trace: TraceRecorder | None = None
+        self.frames_rx = 0
+        self.decode_errors = 0
+
+    # ------------------------------------------------------------------ bus edge
+    def _send(self, name: str, signals: dict[str, Any], counter: int | None = None) -> None:
+        msg = self.codec.encode(name, signals, counter=counter, timestamp=self.wall())
+        try:
+            self.bus.send(msg)
+        except can.CanError as e:
+            raise BusError(f"send {name} failed on {self.resolved.interface}: {e}") from e
+        if self.trace is not None:
+            self.trace.log(msg, is_rx=False)
+
+    def _handle(self, msg: can.Message) -> None:
+        if msg.arbitration_id in self.own_ids or msg.is_error_frame:
+            return  # our own frames come back on udp_multicast; they are logged at send
+        self.frames_rx += 1
+        if self.trace is not None:
+            self.trace.log(msg)
+        try:
+            d = self.codec.decode(msg)
+        except FrameDecodeError as e:
+            self.decode_errors += 1
+            log.debug("ignored frame: %s", e)
+            return
+        name, s = d.spec.name, d.signals
+        if name == dbc.BRAKE_CMD:
+            if d.crc_ok is False:
+                return
+            echo = int(s["BrakeCmd_EchoCounter"])
+            self.cmd = _Cmd(
+                float(s["BrakeCmd_Torque"]),
+                int(s["BrakeCmd_AbsActive"]),
+                int(s["BrakeCmd_Status"]),
+                echo,
+                self.core.k,
+            )
+            t_sent = self.send_time.pop(echo, None)
+            if t_sent is not None:
+                self.timing.rtt_s.append(self.clock() - t_sent)
+        elif name == dbc.ECU_ESTIMATE:
+            self.est = {
+                "vx_hat_mps": float(s["EcuEstimate_VxHat"]),
+                "theta_hat": float(s["EcuEstimate_ThetaHat"]),
+                "sigma0_hat_per_m": float(s["EcuEstimate_Sigma0Hat"]),
+                "slip_hat": float(s["EcuEstimate_Slip"]),
+                "lambda_d": float(s["EcuEstimate_LambdaD"]),
+                "est_coasting": float(s["EcuEstimate_Coasting"]),
+            }
+            self.est_fresh = True
+        elif name == dbc.ECU_STATUS:
+            if int(s["EcuStatus_RunId"]) == self.run_id and int(s["EcuStatus_State"]) >= 1:
+                self.ecu_ready = True
+                idx = int(s["EcuStatus_Strategy"])
+                self.ecu_strategy = STRATEGY_NAMES[idx] if idx < len(STRATEGY_NAMES) else None
+
+    def _recv_until(self, deadline: float, stop: Callable[[], bool] | None = None) -> None:
+        while True:
+            if stop is not None and stop():
+                return
+            remaining = deadline - self.clock()
+            if remaining <= 0:
+                # take what is already queued without blocking
+                msg = self.bus.recv(timeout=0.0)
+                if msg is None:
+                    return
+            else:
+                msg = self.bus.recv(timeout=remaining)
+                if msg is None:
+                    return
+            self._handle(msg)
+
+    def _bench_ctrl(self, state: int, step: int = 0) -> None:
+        self._send(
+            dbc.BENCH_CTRL,
+            {
+                "BenchCtrl_State": state,
+                "BenchCtrl_Lockstep": int(self.opt.mode == "lockstep"),
+                "BenchCtrl_RunId": self.run_id,
+                "BenchCtrl_Step": step % 65536,
+            },
+        )
+
+    # ------------------------------------------------------------------ handshake
+    def wait_for_ecu(self) -> None:
+        self._say(
+            f"plant: waiting up to {self.opt.wait_ecu_s:.0f} s for an ECU "
+            f"(run {self.run_id}; start `abs-bench ecu` with the same bus options)"
+        )
+        t_end = self.clock() + self.opt.wait_ecu_s
+        while not self.ecu_ready:
+            if self.clock() >= t_end:
+                self._bench_ctrl(4)
+                raise BusTimeoutError(
+                    f"no ECU answered within {self.opt.wait_ecu_s:.0f} s on "
+                    f"{self.resolved.interface} {self.resolved.channel}"
+                )
+            self._bench_ctrl(1)
+            self._recv_until(self.clock() + 0.1, stop=lambda: self.ecu_ready)
+        self._say(f"plant: ECU ready, strategy {self.ecu_strategy}")
+
+    # ------------------------------------------------------------------ main loop
+    def run(self) -> dict[str, Any]:
+        self.out.mkdir(parents=True, exist_ok=True)
+        label = self.resolved.channel if self.resolved.interface == "socketcan" else "vcan0"
+        self.trace = TraceRecorder(self.out / "trace.log", label=label)
+        truth_f = open(self.out / "truth.csv", "w", newline="", encoding="utf-8")  # noqa: SIM115
+        writer = csv.writer(truth_f, lineterminator="\n")
+        writer.writerow((*TRUTH_COLUMNS, *EST_COLUMNS))
+        rows: list[tuple[Any, ...]] = []
+        t_start_wall = self.wall()
+        aborted: str | None = None
+        try:
+            self.wait_for_ecu()
+            send_truth = self.ecu_strategy == "oracle"
+            self._bench_ctrl(2)
+            lockstep = self.opt.mode == "lockstep"
+            t0 = self.clock()
+            next_progress = 0.0
+            core = self.core
+            miss_streak = 0
+            while not core.finished:
+                k = core.k
+                c = k % 16
+                meas = core.sense()
+                self.send_time[c] = self.clock()
+                self._send(dbc.WHEEL_SPEED, {"WheelSpeed_Omega": meas.omega_radps}, counter=c)
+                self._send(dbc.LONG_ACCEL, {"LongAccel_Ax": meas.a_mps2}, counter=c)
+                if send_truth:
+                    self._send(
+                        dbc.PLANT_TRUTH,
+                        {"PlantTruth_Vx": core.state.v_x, "PlantTruth_Theta": core.road.theta},
+                        counter=c,
+                    )
+                if k % 100 == 0 and k:
+                    self._bench_ctrl(2, k)
+
+                def answered(c: int = c, k: int = k) -> bool:
+                    return self.cmd.echo == c and self.cmd.k_received >= k
+
+                if lockstep:
+                    wait = self.opt.lockstep_timeout_s if miss_streak < 3 else 0.0
+                    self._recv_until(self.clock() + wait, stop=answered)
+                else:
+                    self._recv_until(t0 + (k + 1) * self.dt)
+                if answered():
+                    miss_streak = 0
+                else:
+                    miss_streak += 1
+                    if self.cmd.k_received >= 0 and self.cmd.k_received > k - 1:
+                        self.timing.late += 1
+                    else:
+                        self.timing.missing += 1
+                # fresh enough: the last command arrived within the timeout
+                fresh = self.cmd.k_received >= 0 and (
+                    k - self.cmd.k_received < self.opt.cmd_timeout_cycles
+                )
+                driver = core.driver_demand_next()
+                if fresh:
+                    request = min(driver, self.cmd.torque)
+                    source = "ecu"
+                else:
+                    request = driver
+                    source = "driver_fallback"
+                    self.timing.fallback_cycles += 1
+                row = (
+                    *core.truth_row(self.cmd.torque, driver, source),
+                    int(self.est_fresh),
+                    *(self.est.get(c, math.nan) for c in EST_COLUMNS[1:7]),
+                    self.cmd.abs_active,
+                    self.cmd.status,
+                )
+                self.est_fresh = False
+                rows.append(row)
+                writer.writerow([_fmt(v) for v in row])
+                if k % 200 == 0:
+                    truth_f.flush()
+                core.advance(request)
+                if self.opt.progress and core.t_s >= next_progress:
+                    next_progress += 0.5
+                    self._progress()
+            # the final state (v_x below the stop speed) closes the record
+            final = (
+                *core.truth_row(self.cmd.torque, core.driver_demand_next(), "end"),
+                int(self.est_fresh),
+                *(self.est.get(c, math.nan) for c in EST_COLUMNS[1:7]),
+                self.cmd.abs_active,
+                self.cmd.status,
+            )
+            rows.append(final)
+            writer.writerow([_fmt(v) for v in final])
+            self._bench_ctrl(3, core.k)
+            self._bench_ctrl(3, core.k)
+            wall_s = self.clock() - t0
+        except KeyboardInterrupt:
+            aborted = "interrupted"
+            wall_s = math.nan
+            self._try_abort()
+        except BusError as e:
+            aborted = str(e)
+            wall_s = math.nan
+            self._try_abort()
+            raise
+        finally:
+            truth_f.close()
+            if self.trace is not None:
+                self.trace.close()
+            summary = self._summary(rows, wall_s, t_start_wall, aborted)
+            (self.out / "summary.json").write_text(
+                json.dumps(summary, indent=2, allow_nan=False) + "\n", encoding="utf-8"
+            )
+        return summary
+
+    def _try_abort(self) -> None:
+        try:
+            self._bench_ctrl(4, self.core.k)
+        except Exception:  # noqa: BLE001 - best effort on the way out
+            pass
+
+    # ------------------------------------------------------------------ reporting
+    def _say(self, text: str) -> None:
+        print(text, file=self.stream, flush=True)
+
+    def _progress(self) -> None:
+        s = self.core.state
+        lam = (s.v_x - 0.3 * s.omega) / max(s.v_x, 0.1)
+        state = "ABS" if self.cmd.abs_active else "driver"
+        self._say(
+            f"plant: t={self.core.t_s:5.2f} s  v_x={s.v_x:6.2f} m/s  slip={lam:5.3f}  {state}"
+        )
+
+    def _summary(
+        self, rows: list[tuple[Any, ...]], wall_s: float, t_start_wall: float, aborted: str | None
+    ) -> dict[str, Any]:
+        col = {n: i for i, n in enumerate((*TRUTH_COLUMNS, *EST_COLUMNS))}
+        res: dict[str, Any] = {
+            "scenario": self.scn.name,
+            "mode": self.opt.mode,
+            "strategy": self.ecu_strategy,
+            "interface": self.resolved.interface,
+            "channel": self.resolved.channel,
+            "bitrate": self.resolved.bitrate,
+            "seed": self.scn.seed,
+            "run_id": self.run_id,
+            "aborted": aborted,
+        }
+        m: dict[str, Any] = {}
+        if rows:
+            arr = np.array([r[: col["cmd_source"]] for r in rows], dtype=float)
+            fresh = np.array([r[col["est_fresh"]] for r in rows], dtype=bool)
+            est = np.array(
+                [[r[col["vx_hat_mps"]], r[col["theta_hat"]], r[col["sigma0_hat_per_m"]]] for r in rows],
+                dtype=float,
+            )
+            t = arr[:, col["t_s"]]
+            rm = metrics.compute(
+                t,
+                arr[:, col["v_x_mps"]],
+                arr[:, col["distance_m"]],
+                arr[:, col["slip"]],
+                arr[:, col["theta"]],
+                self.scn.sigma0,
+                t[fresh],
+                est[fresh, 0],
+                est[fresh, 1],
+                est[fresh, 2],
+                [st.t_s for st in self.scn.theta_steps],
+                self.scn.stop_speed_mps,
+            )
+            m = rm.to_dict()
+        res.update(m)
+        rtt = np.array(self.timing.rtt_s) * 1e6
+        cycles = len(rows)
+        res.update(
+            {
+                "cycles": cycles,
+                "late_commands": self.timing.late,
+                "missing_commands": self.timing.missing,
+                "late_command_share": (
+                    (self.timing.late + self.timing.missing) / cycles if cycles else None
+                ),
+                "fallback_cycles": self.timing.fallback_cycles,
+                "wall_time_s": None if not math.isfinite(wall_s) else round(wall_s, 3),
+                "realtime_factor": (
+                    round(cycles * self.dt / wall_s, 3)
+                    if math.isfinite(wall_s) and wall_s > 0
+                    else None
+                ),
+                "rtt_us": {
+                    "count": int(rtt.size),
+                    "p50": float(np.percentile(rtt, 50)) if rtt.size else None,
+                    "p99": float(np.percentile(rtt, 99)) if rtt.size else None,
+                    "max": float(rtt.max()) if rtt.size else None,
+                },
+                "frames_received": self.frames_rx,
+                "decode_errors": self.decode_errors,
+                "started_at_unix": round(t_start_wall, 3),
+                "software": {"abs_bench": __version__, "python-can": can.__version__},
+                "scenario_definition": self.scn.to_dict(),
+            }
+        )
+        return res
