@@ -91,8 +91,16 @@ def parse_bus_option(text: str) -> tuple[str, Any]:
     return key.strip(), value
 
 
+def _unknown_interface(name: str) -> str:
+    return f"unknown CAN interface {name!r}; python-can knows: " + ", ".join(
+        sorted(can.VALID_INTERFACES)
+    )
+
+
 def resolve(cfg: BusConfig) -> ResolvedBus:
     """Merge CLI options with python-can's config sources and apply the bench default."""
+    if cfg.interface and cfg.interface not in can.VALID_INTERFACES:
+        raise ConfigError(_unknown_interface(cfg.interface))
     given: dict[str, Any] = dict(cfg.options)
     if cfg.interface:
         given["interface"] = cfg.interface
@@ -131,10 +139,7 @@ def resolve(cfg: BusConfig) -> ResolvedBus:
         interface = DEFAULT_INTERFACE
         source += "; default interface: udp_multicast, hop_limit=0 keeps frames on this host"
     if interface not in can.VALID_INTERFACES:
-        raise ConfigError(
-            f"unknown CAN interface {interface!r}; python-can knows: "
-            + ", ".join(sorted(can.VALID_INTERFACES))
-        )
+        raise ConfigError(_unknown_interface(str(interface)))
     channel = merged.pop("channel", None)
     bitrate = int(merged.pop("bitrate", None) or DEFAULT_BITRATE)
     kwargs = {k: v for k, v in merged.items() if v is not None}

@@ -119,6 +119,9 @@ class Codec:
             lo = sig.minimum if sig.minimum is not None else v
             hi = sig.maximum if sig.maximum is not None else v
             values[sig.name] = min(max(v, lo), hi)
+        missing = [sig.name for sig in spec.msg.signals if sig.name not in values]
+        if missing:
+            raise FrameDecodeError(f"cannot encode {name}: missing signals {', '.join(missing)}")
         try:
             data = bytearray(spec.msg.encode(values, scaling=True, strict=False))
         except Exception as e:

@@ -15,8 +15,9 @@ a failure of the frame that reveals them (see :class:`Outcome`).
 
 The state machine follows the AUTOSAR E2E one (SWS E2ELibrary, ``E2E_SMCheck``), simplified to
 "no error tolerated": NODATA until the first frame, INIT until ``min_ok_init`` consecutive
-acceptable frames, then VALID; any error or a timeout makes it INVALID, and it is VALID again
-after ``min_ok_recover`` consecutive acceptable frames.
+acceptable frames (OK or LOST), then VALID; any error, or a timeout of a message that has had
+data, makes it INVALID, and it is VALID again after ``min_ok_recover`` consecutive acceptable
+frames. A message that never arrived stays NODATA through its timeout.
 """
 
 from __future__ import annotations
@@ -62,10 +63,17 @@ class Outcome(StrEnum):
     UNDECODABLE = "undecodable"
 
 
-# Outcomes whose payload is acceptable data. LOST is acceptable: the frame passed every check,
-# only its predecessors are missing, and a few missing samples are what the timeout factor
-# tolerates anyway. Throwing the good frame away would turn one loss into two.
-_ACCEPTABLE = frozenset({Outcome.OK, Outcome.LOST})
+# The hot path works on small ints and module-level aliases: hashing an Enum member or reading
+# ``Outcome.OK`` runs Python-level code, several times slower than an int compare.
+_OUTCOMES = tuple(Outcome)
+_OK = _OUTCOMES.index(Outcome.OK)
+_WRONG_CRC = _OUTCOMES.index(Outcome.WRONG_CRC)
+_REPEATED = _OUTCOMES.index(Outcome.REPEATED)
+_LOST = _OUTCOMES.index(Outcome.LOST)
+_WRONG_SEQUENCE = _OUTCOMES.index(Outcome.WRONG_SEQUENCE)
+_WRONG_DLC = _OUTCOMES.index(Outcome.WRONG_DLC)
+_OUT_OF_RANGE = _OUTCOMES.index(Outcome.OUT_OF_RANGE)
+_UNDECODABLE = _OUTCOMES.index(Outcome.UNDECODABLE)
 
 
 class E2EState(StrEnum):
@@ -75,6 +83,9 @@ class E2EState(StrEnum):
     INIT = "init"
     VALID = "valid"
     INVALID = "invalid"
+
+
+_NODATA, _INIT, _VALID, _INVALID = E2EState.NODATA, E2EState.INIT, E2EState.VALID, E2EState.INVALID
 
 
 @dataclass(slots=True)
@@ -188,10 +199,9 @@ class MessageSupervisor:
 
     __slots__ = (
         "spec", "timeout_factor", "timeout_s", "max_delta_counter", "min_ok_init",
-        "min_ok_recover", "state", "counts", "lost_total", "timeouts", "last",
+        "min_ok_recover", "state", "lost_total", "timeouts", "last", "_counts", "_decode",
         "_ranges", "_protected", "_dlc", "_counter_signal", "_last_counter", "_t_counter",
-        "_skipped",
-        "_ok_run", "_t_ref", "_t_last_valid", "_timed_out", "_resync", "_unreported",
+        "_skipped", "_ok_run", "_t_ref", "_t_last_valid", "_timed_out", "_resync", "_unreported",
     )
 
     def __init__(
@@ -224,12 +234,13 @@ class MessageSupervisor:
         self._protected = spec.data_id_base is not None
         self._dlc = spec.dlc
         self._counter_signal = spec.counter_signal
+        self._decode = spec.msg.decode
         self.reset()
 
     def reset(self) -> None:
         """Forget everything: state NODATA, counts zero, no timeouts, timeout supervision off."""
-        self.state = E2EState.NODATA
-        self.counts: dict[Outcome, int] = dict.fromkeys(Outcome, 0)
+        self.state = _NODATA
+        self._counts = [0] * len(_OUTCOMES)
         self.lost_total = 0
         self.timeouts: list[TimeoutRecord] = []
         self.last: Verdict | None = None
@@ -246,6 +257,11 @@ class MessageSupervisor:
     @property
     def name(self) -> str:
         return self.spec.name
+
+    @property
+    def counts(self) -> dict[Outcome, int]:
+        """Frames per outcome since the last reset (every outcome present)."""
+        return dict(zip(_OUTCOMES, self._counts, strict=True))
 
     @property
     def timed_out(self) -> bool:
@@ -280,8 +296,8 @@ class MessageSupervisor:
         self._resync = True
         self._unreported += 1
         self._ok_run = 0
-        if self.state is not E2EState.NODATA:
-            self.state = E2EState.INVALID
+        if self.state is not _NODATA:
+            self.state = _INVALID
         self.timeouts.append(
             TimeoutRecord(
                 t_last_valid=self._t_last_valid,
@@ -301,16 +317,15 @@ class MessageSupervisor:
         self._expire(now)  # a gap poll() did not see is still a timeout
         data = frame.data
         if len(data) != self._dlc:
-            return self._finish(Outcome.WRONG_DLC, 0, None, now, None)
+            return self._finish(_WRONG_DLC, 0, None, now, None)
         if decoded is None:
             try:
                 # a fresh dict per call (no copy needed); a single message, never a container
                 signals = cast(
-                    dict[str, Any],
-                    self.spec.msg.decode(bytes(data), decode_choices=False, scaling=True),
+                    dict[str, Any], self._decode(bytes(data), decode_choices=False, scaling=True)
                 )
             except Exception:  # cantools raises several types for a payload it cannot unpack
-                return self._finish(Outcome.UNDECODABLE, 0, None, now, None)
+                return self._finish(_UNDECODABLE, 0, None, now, None)
             crc_ok = None
             if self._protected:
                 assert self.spec.data_id_base is not None
@@ -324,9 +339,9 @@ class MessageSupervisor:
                 float(frame.timestamp),
             )
         if decoded.crc_ok is False:
-            return self._finish(Outcome.WRONG_CRC, 0, decoded, now, None)
+            return self._finish(_WRONG_CRC, 0, decoded, now, None)
 
-        outcome = Outcome.OK
+        code = _OK
         lost = 0
         counter = decoded.counter
         if counter is not None:
@@ -334,33 +349,36 @@ class MessageSupervisor:
             if last is not None:
                 delta = (counter - last) % COUNTER_MODULO
                 if delta == 0:
-                    outcome = Outcome.REPEATED  # even right after a timeout: never a resync
+                    code = _REPEATED  # even right after a timeout: never a resync
                 elif self._resync:
                     pass  # first counter after a timeout: the step is explained by the gap
                 elif delta - 1 > self.max_delta_counter + self._skipped:
-                    outcome = Outcome.WRONG_SEQUENCE
+                    code = _WRONG_SEQUENCE
                 else:
                     lost = max(0, delta - 1 - self._skipped)
                     if lost:
-                        outcome = Outcome.LOST
-        if outcome is not Outcome.REPEATED and outcome is not Outcome.WRONG_SEQUENCE:
+                        code = _LOST
+        if code != _REPEATED and code != _WRONG_SEQUENCE and self._ranges:
             sig = decoded.signals
             for name, lo, hi in self._ranges:
                 v = sig[name]
                 if v < lo or v > hi:
-                    outcome = Outcome.OUT_OF_RANGE
+                    code = _OUT_OF_RANGE
                     break
-        return self._finish(outcome, lost, decoded, now, counter)
+        return self._finish(code, lost, decoded, now, counter)
 
     def _finish(
-        self, outcome: Outcome, lost: int, decoded: Decoded | None, now: float, counter: int | None
+        self, code: int, lost: int, decoded: Decoded | None, now: float, counter: int | None
     ) -> Verdict:
-        self.counts[outcome] += 1
+        self._counts[code] += 1
         self.lost_total += lost
-        acceptable = outcome in _ACCEPTABLE
+        # OK and LOST are acceptable data. LOST is: the frame passed every check, only its
+        # predecessors are missing, and a few missing samples are what the timeout factor
+        # tolerates anyway. Throwing the good frame away would turn one loss into two.
+        acceptable = code in (_OK, _LOST)
         # The counter reference moves with every frame whose counter is trusted (valid CRC, not a
         # repeat); for a message without counter, with every acceptable frame.
-        if acceptable or (counter is not None and outcome is not Outcome.REPEATED):
+        if acceptable or (counter is not None and code != _REPEATED):
             if self._timed_out:
                 self._add_missed(now, counter)
             self._last_counter = counter
@@ -374,22 +392,22 @@ class MessageSupervisor:
                 self._timed_out = False
                 self.timeouts[-1]["t_end"] = now
             self._t_ref = self._t_last_valid = now
-            self._ok_run += 1
+            ok_run = self._ok_run = self._ok_run + 1
             state = self.state
-            if state is E2EState.NODATA:
-                state = E2EState.INIT
-            if (state is E2EState.INIT and self._ok_run >= self.min_ok_init) or (
-                state is E2EState.INVALID and self._ok_run >= self.min_ok_recover
-            ):
-                state = E2EState.VALID
-            self.state = state
-            usable = state is E2EState.VALID
+            if state is not _VALID:
+                if state is _NODATA:
+                    state = _INIT
+                if (state is _INIT and ok_run >= self.min_ok_init) or (
+                    state is _INVALID and ok_run >= self.min_ok_recover
+                ):
+                    state = _VALID
+                self.state = state
+            usable = state is _VALID
         else:
             self._ok_run = 0
-            self.state = E2EState.INVALID
+            state = self.state = _INVALID
             usable = False
-        verdict = Verdict(outcome, lost, self.state, decoded, usable)
-        self.last = verdict
+        verdict = self.last = Verdict(_OUTCOMES[code], lost, state, decoded, usable)
         return verdict
 
     def _add_missed(self, now: float, counter: int | None) -> None:
@@ -418,7 +436,7 @@ class MessageSupervisor:
             "frame_id": self.spec.frame_id,
             "cycle_ms": self.spec.cycle_s * 1000.0,
             "timeout_ms": self.timeout_s * 1000.0,
-            "frames": sum(self.counts.values()),
+            "frames": sum(self._counts),
             "counts": {o.value: n for o, n in self.counts.items()},
             "lost_frames": self.lost_total,
             "timeouts": [dict(t) for t in self.timeouts],

@@ -1,0 +1,102 @@
+"""The CLI as a user types it: help, bus load, and one-line errors for bad input."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import pytest
+
+from cli_helpers import run_cli
+
+
+def one_line_error(proc):
+    assert proc.returncode != 0
+    lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
+    assert lines and lines[-1].startswith("error: "), proc.stderr
+    assert "Traceback" not in proc.stderr
+    return lines[-1]
+
+
+def test_help_lists_subcommands():
+    proc = run_cli("--help")
+    assert proc.returncode == 0
+    for sub in ("plant", "ecu", "sil", "busload"):
+        assert sub in proc.stdout
+
+
+@pytest.mark.parametrize("module", ["plant_emulator", "ecu_app"])
+def test_python_m_entry_points_run_the_same_code(module):
+    proc = subprocess.run(
+        [sys.executable, "-m", module, "--help"], capture_output=True, text=True, check=False
+    )
+    assert proc.returncode == 0
+    assert "--interface" in proc.stdout and "--channel" in proc.stdout
+
+
+def test_busload_prints_the_dbc_budget():
+    proc = run_cli("busload")
+    assert proc.returncode == 0
+    assert "ABS_WheelSpeed" in proc.stdout and "58.69%" in proc.stdout
+
+
+def test_bad_scenario_file(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[plant]\nthetta = 2\n")
+    line = one_line_error(run_cli("sil", "--scenario", str(bad)))
+    assert "plant.thetta" in line
+
+
+def test_out_of_range_scenario_value(tmp_path):
+    bad = tmp_path / "fast.toml"
+    bad.write_text("[plant]\nv0_mps = 500\n")
+    assert "plant.v0_mps" in one_line_error(run_cli("plant", "--scenario", str(bad)))
+
+
+def test_unknown_scenario_name():
+    assert "not a built-in" in one_line_error(run_cli("sil", "--scenario", "moon"))
+
+
+def test_unknown_interface():
+    line = one_line_error(run_cli("sil", "--interface", "nosuchbus", "--channel", "x"))
+    assert "unknown CAN interface 'nosuchbus'" in line
+
+
+def test_socketcan_absent_is_a_clear_error():
+    """On a kernel without SocketCAN the failure must say so, not skip or hang."""
+    proc = run_cli("ecu", "--interface", "socketcan", "--channel", "vcan_nonexistent",
+                   "--ignore-can-config", "--max-runs", "1")
+    line = one_line_error(proc)
+    assert "cannot open socketcan channel vcan_nonexistent" in line
+
+
+def test_plant_alone_times_out_waiting_for_ecu(tmp_path, udp_port):
+    proc = run_cli(
+        "plant", "--interface", "udp_multicast", "--ignore-can-config", "--bus-option",
+        f"port={udp_port}", "--wait-ecu", "0.5", "--out", str(tmp_path / "r"),
+    )
+    line = one_line_error(proc)
+    assert "no ECU answered" in line
+    assert "waiting up to" in proc.stderr
+    # the run folder is still complete
+    assert (tmp_path / "r" / "summary.json").exists()
+
+
+def test_sil_prints_summary_and_writes_run_folder(tmp_path, udp_port):
+    out = tmp_path / "run"
+    proc = run_cli(
+        "sil", "--mode", "lockstep", "--scenario", "high_mu", "--out", str(out),
+        "--interface", "udp_multicast", "--ignore-can-config",
+        "--bus-option", f"port={udp_port}", "--quiet",
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert "stopping distance" in proc.stdout
+    assert "bus: interface=udp_multicast" in proc.stderr and "hop_limit=0" in proc.stderr
+    for f in ("summary.json", "truth.csv", "trace.log", "ecu.log"):
+        assert (out / f).stat().st_size > 0, f
+    header = (out / "truth.csv").read_text().splitlines()[0].split(",")
+    for col in ("t_s", "v_x_mps", "omega_radps", "z_m", "torque_applied_Nm", "slip",
+                "vx_hat_mps", "theta_hat"):
+        assert col in header
+    first = (out / "trace.log").read_text().splitlines()[0]
+    assert first.startswith("(") and ") vcan0 " in first
