@@ -123,33 +123,6 @@ class TimeoutRecord(TypedDict):
     frames_missed: int | None
 
 
-def _crc8h2f_table() -> tuple[int, ...]:
-    table = []
-    for byte in range(256):
-        crc = byte
-        for _ in range(8):
-            crc = ((crc << 1) ^ 0x2F) & 0xFF if crc & 0x80 else (crc << 1) & 0xFF
-        table.append(crc)
-    return tuple(table)
-
-
-_CRC8H2F = _crc8h2f_table()
-
-
-def profile2_crc(data: bytes | bytearray, data_id_base: int) -> int:
-    """AUTOSAR profile 2 CRC8 (poly 0x2F, init and xor-out 0xFF) over bytes 1.. and the data ID.
-
-    Same result as ``MessageSpec.crc_of`` (cantools/crccheck; a test checks every counter), but
-    table-driven: about 1 µs instead of 8.5 µs, which matters at three frames per 1 ms cycle.
-    """
-    crc = 0xFF
-    table = _CRC8H2F
-    for i in range(1, len(data)):
-        crc = table[crc ^ data[i]]
-    crc = table[crc ^ ((data_id_base + (data[1] & 0x0F)) & 0xFF)]
-    return crc ^ 0xFF
-
-
 def _range_checks(spec: MessageSpec) -> tuple[tuple[str, float, float], ...]:
     """Signals whose raw range can leave the DBC ``[min, max]``, with the bounds to check.
 
@@ -328,8 +301,8 @@ class MessageSupervisor:
                 return self._finish(_UNDECODABLE, 0, None, now, None)
             crc_ok = None
             if self._protected:
-                assert self.spec.data_id_base is not None
-                crc_ok = data[0] == profile2_crc(data, self.spec.data_id_base)
+                # cantools computes the CRC (crccheck); ~9 us, cheap enough at 3 frames/ms
+                crc_ok = data[0] == self.spec.crc_of(data)
             csig = self._counter_signal
             decoded = Decoded(
                 self.spec,

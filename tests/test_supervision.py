@@ -17,7 +17,6 @@ from abs_bench.supervision import (
     MessageSupervisor,
     Outcome,
     Supervisor,
-    profile2_crc,
 )
 
 DT = 0.001  # the DBC's 1 ms cycle of the loop messages
@@ -67,18 +66,6 @@ def brake_raw_torque(codec: Codec, k: int, raw: int) -> can.Message:
 
 def feed(sup: MessageSupervisor, frames: list[can.Message]) -> list[Outcome]:
     return [sup.on_frame(f, f.timestamp).outcome for f in frames]
-
-
-def test_fast_crc_equals_codec_crc(codec: Codec) -> None:
-    rng = random.Random(1)
-    for spec in codec.specs.values():
-        if spec.data_id_base is None:
-            continue
-        for counter in range(16):
-            for _ in range(20):
-                data = bytearray(rng.randrange(256) for _ in range(spec.dlc))
-                data[1] = (data[1] & 0xF0) | counter
-                assert profile2_crc(data, spec.data_id_base) == spec.crc_of(data)
 
 
 def test_clean_stream_is_ok_and_valid(codec: Codec) -> None:
