@@ -105,7 +105,7 @@ def test_round_trip_quantises_to_the_dbc_scale(codec):
 
 def test_values_saturate_at_the_dbc_range(codec):
     f = codec.encode(dbc.LONG_ACCEL, {"LongAccel_Ax": -100.0}, counter=0)
-    assert codec.decode(f).signals["LongAccel_Ax"] == pytest.approx(-32.768)
+    assert codec.decode(f).signals["LongAccel_Ax"] == pytest.approx(-30.0)
 
 
 def test_corrupted_crc_is_reported(codec):

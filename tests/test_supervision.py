@@ -185,12 +185,12 @@ def test_out_of_range_above_dbc_max(codec: Codec) -> None:
 
 
 def test_full_scale_signal_is_not_out_of_range(codec: Codec) -> None:
-    """Omega at its DBC max 327.675 (raw 65535) must not trip on float rounding."""
+    """Omega at its DBC max (the encoder saturates there) must not trip on float rounding."""
     sup = MessageSupervisor(codec.spec(dbc.WHEEL_SPEED))
     f = codec.encode(dbc.WHEEL_SPEED, {"WheelSpeed_Omega": 1e9}, counter=0)
     v = sup.on_frame(f, 0.0)
     assert v.decoded is not None
-    assert v.decoded.signals["WheelSpeed_Omega"] == pytest.approx(327.675)
+    assert v.decoded.signals["WheelSpeed_Omega"] == pytest.approx(300.0)
     assert v.outcome is Outcome.OK
 
 

@@ -151,14 +151,21 @@ def run_observer(
 
 
 @pytest.mark.parametrize(
-    ("z_substeps", "beta", "quantisation_var"),
-    [(1, 0.0, (0.0, 0.0)), (4, 1.0, (0.01**2 / 12, 0.01**2 / 12))],
+    ("theta", "peak_Nm", "z_substeps", "beta", "quantisation_var"),
+    [
+        (1.0, 700.0, 1, 0.0, (0.0, 0.0)),
+        (4.0, 250.0, 4, 1.0, (0.01**2 / 12, 0.01**2 / 12)),
+    ],
 )
 def test_agrees_with_filterpy(
-    z_substeps: int, beta: float, quantisation_var: tuple[float, float]
+    theta: float,
+    peak_Nm: float,
+    z_substeps: int,
+    beta: float,
+    quantisation_var: tuple[float, float],
 ) -> None:
     op = ObserverParams(z_substeps=z_substeps, beta=beta)
-    first, Ms, ys, _ = simulate(1.0, torque_profile(700.0), 300, seed=3, drop_every=37)
+    first, Ms, ys, _ = simulate(theta, torque_profile(peak_Nm), 300, seed=3, drop_every=37)
     ours = ConstrainedUKF(op, quantisation_var=quantisation_var)
     ours.reset(first[0], first[1], VP.r_m * first[0])
     ref, ref_step = filterpy_reference(op, quantisation_var, ours.x)
@@ -230,10 +237,10 @@ def test_prior_stays_in_box_while_braking() -> None:
 @pytest.mark.parametrize(
     ("theta", "peak_Nm", "theta_tol", "v_tol"),
     [
-        # measured over seeds 1-5: worst theta error in the last 50 ms 9.9 %, worst |v_x error|
-        # after 0.2 s 0.19 m/s (SPEC reports 0.17-0.22 m/s RMS on ice)
+        # measured over seeds 1-8: worst theta error in the last 50 ms 9.9 %, worst |v_x error|
+        # after 0.2 s 0.21 m/s (SPEC reports 0.17-0.22 m/s RMS on ice)
         (4.0, 250.0, 0.15, 0.3),
-        # measured: worst theta error in the last 50 ms 11.3 %, worst |v_x error| 0.12 m/s
+        # measured over seeds 1-8: worst theta error 11.3 %, worst |v_x error| 0.12 m/s
         (1.0, 700.0, 0.15, 0.2),
     ],
 )
