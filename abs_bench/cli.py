@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import datetime as _dt
+import json
 import logging
 import os
 import signal
@@ -18,8 +19,11 @@ from pathlib import Path
 from typing import Any
 
 from . import __version__
+from . import faults as faults_mod
 from .bus import BusConfig, open_bus, parse_bus_option, resolve
-from .errors import AbsBenchError
+from .codec import Codec
+from .errors import AbsBenchError, ConfigError
+from .faults import FaultInjector
 
 log = logging.getLogger(__name__)
 
@@ -72,6 +76,8 @@ def cmd_plant(a: argparse.Namespace) -> int:
         scn = scn_mod.Scenario(**{**scn.__dict__, "seed": a.seed})
     if a.duration is not None:
         scn = scn_mod.Scenario(**{**scn.__dict__, "duration_s": a.duration})
+    codec = Codec()
+    faults = _faults(a.fault, codec, "Plant")
     resolved = resolve(_bus_config(a))
     out = Path(a.out) if a.out else _default_out(scn.name)
     print(f"plant: {resolved.describe()}", file=sys.stderr, flush=True)
@@ -82,22 +88,61 @@ def cmd_plant(a: argparse.Namespace) -> int:
             resolved,
             scn,
             out,
-            PlantOptions(mode=a.mode, wait_ecu_s=a.wait_ecu, progress=not a.quiet),
+            PlantOptions(
+                mode=a.mode,
+                wait_ecu_s=a.wait_ecu,
+                progress=not a.quiet,
+                timeout_factor=a.timeout_factor,
+            ),
+            codec=codec,
+            faults=faults,
         )
         summary = node.run()
     finally:
         bus.shutdown()
-    print(format_summary(summary, out))
+    if not a.no_table:
+        print(format_summary(summary, out))
     return 0 if summary.get("aborted") is None else 1
+
+
+def _faults(texts: list[str], codec: Codec, side: str) -> FaultInjector | None:
+    """The faults this side (DBC sender 'Plant' or 'ECU') injects; others are rejected."""
+    specs = []
+    for t in texts:
+        spec = faults_mod.parse(t, codec)
+        owner = "ECU" if spec.kind == "kill-ecu" else _sender(codec, spec.message)
+        if owner != side:
+            raise ConfigError(
+                f"--fault {t!r}: {spec.message or 'kill-ecu'} is sent by the {owner}; "
+                f"give it to `abs-bench {'ecu' if owner == 'ECU' else 'plant'}` (or to sil)"
+            )
+        specs.append(spec)
+    return FaultInjector(tuple(specs), codec) if specs else None
+
+
+def _sender(codec: Codec, message: str | None) -> str:
+    senders = codec.spec(message).msg.senders if message else ["ECU"]
+    return "ECU" if "ECU" in (senders or []) else "Plant"
 
 
 def cmd_ecu(a: argparse.Namespace) -> int:
     from ecu_app.node import EcuNode, install_signal_handlers
 
+    codec = Codec()
+    faults = _faults(a.fault, codec, "ECU")
     resolved = resolve(_bus_config(a))
     bus = open_bus(resolved)
     try:
-        node = EcuNode(bus, resolved, strategy=a.strategy, max_runs=a.max_runs)
+        node = EcuNode(
+            bus,
+            resolved,
+            strategy=a.strategy,
+            codec=codec,
+            max_runs=a.max_runs,
+            report_path=Path(a.report) if a.report else None,
+            faults=faults,
+            timeout_factor=a.timeout_factor,
+        )
         install_signal_handlers(node)
         node.serve()
     finally:
@@ -109,6 +154,12 @@ def cmd_sil(a: argparse.Namespace) -> int:
     from . import scenario as scn_mod
 
     scn = scn_mod.load(a.scenario)  # fail early, before any process starts
+    codec = Codec()
+    plant_faults, ecu_faults = [], []
+    for t in a.fault:
+        spec = faults_mod.parse(t, codec)
+        owner = "ECU" if spec.kind == "kill-ecu" else _sender(codec, spec.message)
+        (ecu_faults if owner == "ECU" else plant_faults).append(t)
     cfg = _bus_config(a)
     resolved = resolve(cfg)
     out = Path(a.out) if a.out else _default_out(scn.name, a.strategy)
@@ -117,10 +168,17 @@ def cmd_sil(a: argparse.Namespace) -> int:
     print(f"sil: run folder {out}", file=sys.stderr, flush=True)
     bus_argv = cfg.to_argv()
     py = [sys.executable, "-m"]
-    ecu_cmd = [*py, "ecu_app", *bus_argv, "--strategy", a.strategy, "--max-runs", "1"]
+    ecu_report = out / "ecu_report.json"
+    ecu_report.unlink(missing_ok=True)
+    tf = ["--timeout-factor", str(a.timeout_factor)]
+    ecu_cmd = [
+        *py, "ecu_app", *bus_argv, "--strategy", a.strategy, "--max-runs", "1",
+        "--report", str(ecu_report), *tf, *(x for f in ecu_faults for x in ("--fault", f)),
+    ]
     plant_cmd = [
         *py, "plant_emulator", *bus_argv, "--scenario", a.scenario, "--mode", a.mode,
-        "--out", str(out), "--wait-ecu", str(a.wait_ecu),
+        "--out", str(out), "--wait-ecu", str(a.wait_ecu), "--no-table", *tf,
+        *(x for f in plant_faults for x in ("--fault", f)),
     ]
     if a.seed is not None:
         plant_cmd += ["--seed", str(a.seed)]
@@ -128,6 +186,10 @@ def cmd_sil(a: argparse.Namespace) -> int:
         plant_cmd += ["--duration", str(a.duration)]
     if a.quiet:
         plant_cmd += ["--quiet"]
+    kill_at = next((faults_mod.parse(f).at_s for f in ecu_faults if f.startswith("kill-ecu")), None)
+    if kill_at is not None:
+        print(f"sil: fault injection will kill the ECU process at t = {kill_at} s",
+              file=sys.stderr)
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     with open(out / "ecu.log", "w", encoding="utf-8") as ecu_log:
         ecu = subprocess.Popen(ecu_cmd, stdout=ecu_log, stderr=subprocess.STDOUT, env=env)
@@ -140,7 +202,7 @@ def cmd_sil(a: argparse.Namespace) -> int:
                 rc = plant.wait()
         finally:
             try:
-                ecu.wait(timeout=5.0)
+                ecu.wait(timeout=10.0)
             except subprocess.TimeoutExpired:
                 ecu.terminate()
                 try:
@@ -149,8 +211,23 @@ def cmd_sil(a: argparse.Namespace) -> int:
                     ecu.kill()
                     ecu.wait()
     summary_path = out / "summary.json"
-    if rc != 0 and not summary_path.exists():
+    if not summary_path.exists():
         raise AbsBenchError(f"the plant process failed (exit {rc}); see the messages above")
+    summary = json.loads(summary_path.read_text(encoding="utf-8"))
+    ecu_rep: dict[str, Any]
+    if ecu_report.exists():
+        ecu_rep = json.loads(ecu_report.read_text(encoding="utf-8"))
+    else:
+        ecu_rep = {"missing": True, "exit_code": ecu.returncode,
+                   "killed": ecu.returncode == -signal.SIGKILL}
+    summary["timing"]["ecu"] = ecu_rep
+    summary["faults"]["ecu"] = ecu_rep.get("faults")
+    if ecu_rep.get("killed"):
+        summary["faults"]["ecu_killed"] = True
+    from plant_emulator.node import write_summary
+
+    write_summary(out, summary)
+    print(format_summary(summary, out))
     return rc
 
 
@@ -184,7 +261,54 @@ def format_summary(s: dict[str, Any], out: Path) -> str:
     ]
     if s.get("aborted"):
         lines.append(f"  ABORTED: {s['aborted']}")
+    lines += format_timing(s)
     return "\n".join(lines)
+
+
+def _us(d: dict[str, Any] | None, key: str) -> str:
+    v = (d or {}).get(key)
+    return "   n/a" if v is None else f"{v:6.0f}"
+
+
+def format_timing(s: dict[str, Any]) -> list[str]:
+    """The readable timing and supervision table printed at the end of a run."""
+    tm = s.get("timing") or {}
+    plant, ecu = tm.get("plant") or {}, tm.get("ecu") or {}
+    lines = ["timing:                    p50 us   p99 us  p99.9 us   max us   count"]
+    for label, d in (("  plant RTT sensor->cmd", plant.get("rtt_us")),
+                     ("  ECU compute per cycle", ecu.get("compute_us"))):
+        if d:
+            lines.append(f"{label:26s}{_us(d, 'p50_us')}   {_us(d, 'p99_us')}   "
+                         f"{_us(d, 'p999_us')}   {_us(d, 'max_us')}  {d.get('count', 0):6d}")
+    lines.append(
+        f"  deadline misses: plant {plant.get('deadline_misses')} "
+        f"(late {plant.get('late')}, missing {plant.get('missing')}), "
+        f"ECU over 1 ms {ecu.get('deadline_misses')}"
+    )
+    bl = tm.get("bus_load") or {}
+    if bl:
+        meas = bl.get("measured_pct")
+        lines.append(f"  bus load: predicted {bl.get('predicted_pct', 0):.1f} %, measured "
+                     f"{'n/a' if meas is None else f'{meas:.1f} %'} "
+                     f"({tm.get('bus_load_time_base')} time)")
+    lines.append("supervision:               ok  crc  repeat  lost  seq  dlc  range  timeouts")
+    sup = dict(plant.get("supervision") or {})
+    sup.update(ecu.get("supervision") or {})
+    for name, m in sup.items():
+        c = m.get("counts", {})
+        lines.append(
+            f"  {name:22s}{c.get('ok', 0):6d} {c.get('wrong_crc', 0):4d} "
+            f"{c.get('repeated', 0):7d} {m.get('lost_frames', 0):5d} "
+            f"{c.get('wrong_sequence', 0):4d} {c.get('wrong_dlc', 0):4d} "
+            f"{c.get('out_of_range', 0):6d} {len(m.get('timeouts', [])):9d}"
+        )
+    fs = ecu.get("failsafe_events") or []
+    fb = plant.get("fallback_events") or []
+    if fs or fb:
+        lines.append(f"  ECU fail-safe events {len(fs)}; plant driver-fallback events {len(fb)}")
+    if ecu.get("killed"):
+        lines.append("  the ECU process was killed (fault injection)")
+    return lines
 
 
 # ---------------------------------------------------------------------------- parser
@@ -212,20 +336,42 @@ def build_parser() -> argparse.ArgumentParser:
             "--wait-ecu", type=float, default=30.0, help="seconds to wait for the ECU (30)"
         )
         sp.add_argument("-q", "--quiet", action="store_true", help="no progress lines")
+        sp.add_argument("--no-table", action="store_true", help=argparse.SUPPRESS)
+
+    def common_args(sp: argparse.ArgumentParser) -> None:
+        sp.add_argument(
+            "--fault",
+            action="append",
+            default=[],
+            metavar="KIND:MESSAGE[:k=v,...]",
+            help="inject a fault (repeatable), e.g. drop:ABS_WheelSpeed:share=0.05, "
+            "crc:ABS_LongAccel:at=1.0, stop:ABS_WheelSpeed:at=1.5, kill-ecu:at=1.5; "
+            "see the README",
+        )
+        sp.add_argument(
+            "--timeout-factor",
+            type=float,
+            default=3.0,
+            help="receive timeout as a multiple of the DBC cycle time (default 3)",
+        )
 
     sp = sub.add_parser("plant", help="run the plant emulator for one manoeuvre")
     scenario_args(sp)
+    common_args(sp)
     _add_bus_args(sp)
     sp.set_defaults(func=cmd_plant)
 
     sp = sub.add_parser("ecu", help="run the ECU application until stopped")
     sp.add_argument("--strategy", choices=STRATEGIES, default="ukf", help="default ukf")
     sp.add_argument("--max-runs", type=int, help="exit after this many manoeuvres")
+    sp.add_argument("--report", help="write each run's ECU report (JSON) to this file")
+    common_args(sp)
     _add_bus_args(sp)
     sp.set_defaults(func=cmd_ecu)
 
     sp = sub.add_parser("sil", help="plant and ECU as two processes on one bus, one manoeuvre")
     scenario_args(sp)
+    common_args(sp)
     sp.add_argument("--strategy", choices=STRATEGIES, default="ukf", help="default ukf")
     _add_bus_args(sp)
     sp.set_defaults(func=cmd_sil)

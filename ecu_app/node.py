@@ -1,79 +1,33 @@
-"""The ECU application on a CAN bus: handshake, per-cycle decode → observe → control → encode.
+"""The ECU application on a live CAN bus: a thin loop around ``EcuSession``.
 
-The ECU is event-driven: a cycle runs when the sensor frames of one plant cycle (same alive
-counter) are in. It serves one manoeuvre after another until stopped, starting fresh whenever
-the plant announces a new run.
+It serves one manoeuvre after another until stopped, starting fresh whenever the plant
+announces a new run, and writes each run's report (supervision, timing, fail-safe events) to
+``report_path`` when one is given.
 """
 
 from __future__ import annotations
 
+import json
 import logging
+import os
 import signal
 import sys
 import time
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any, TextIO
 
 import can
-import numpy as np
 
-from abs_bench import dbc
 from abs_bench.bus import ResolvedBus
 from abs_bench.codec import Codec
-from abs_bench.errors import BusError, FrameDecodeError
+from abs_bench.errors import BusError
+from abs_bench.faults import FaultInjector
+from abs_bench.supervision import DEFAULT_TIMEOUT_FACTOR
 
-from .core import STRATEGIES, CycleInput, CycleOutput, EcuCore
+from .session import RECOVER_CYCLES, EcuSession
 
 log = logging.getLogger(__name__)
-
-EST_EVERY = 20  # cycles; must match ABS_EcuEstimate's GenMsgCycleTime / loop cycle
-
-
-def quantisation_var(codec: Codec) -> tuple[float, float]:
-    """LSB^2/12 of the two measured signals, from the DBC scale (SPEC 2)."""
-    w = codec.spec(dbc.WHEEL_SPEED).msg.get_signal_by_name("WheelSpeed_Omega").scale
-    a = codec.spec(dbc.LONG_ACCEL).msg.get_signal_by_name("LongAccel_Ax").scale
-    return (float(w) ** 2 / 12.0, float(a) ** 2 / 12.0)
-
-
-def make_core(strategy: str, codec: Codec) -> EcuCore:
-    lsb = float(codec.spec(dbc.BRAKE_CMD).msg.get_signal_by_name("BrakeCmd_Torque").scale)
-    return EcuCore(strategy, quantisation_var=quantisation_var(codec), torque_lsb=lsb)
-
-
-def encode_outputs(
-    codec: Codec, out: CycleOutput, counter: int, echo: int, est_counter: int | None
-) -> list[can.Message]:
-    """The frames one ECU cycle sends: the estimate (when due) first, then the command."""
-    frames = []
-    if est_counter is not None:
-        frames.append(
-            codec.encode(
-                dbc.ECU_ESTIMATE,
-                {
-                    "EcuEstimate_VxHat": max(out.v_x_hat, 0.0),
-                    "EcuEstimate_ThetaHat": out.theta_hat,
-                    "EcuEstimate_Sigma0Hat": out.sigma0_hat,
-                    "EcuEstimate_Slip": out.slip,
-                    "EcuEstimate_LambdaD": out.lambda_d,
-                    "EcuEstimate_Coasting": int(out.coasting),
-                },
-                counter=est_counter,
-            )
-        )
-    frames.append(
-        codec.encode(
-            dbc.BRAKE_CMD,
-            {
-                "BrakeCmd_EchoCounter": echo,
-                "BrakeCmd_Torque": out.torque_Nm,
-                "BrakeCmd_AbsActive": int(out.abs_active),
-                "BrakeCmd_Status": int(out.status),
-            },
-            counter=counter,
-        )
-    )
-    return frames
 
 
 class EcuNode:
@@ -85,33 +39,32 @@ class EcuNode:
         resolved: ResolvedBus,
         strategy: str = "ukf",
         codec: Codec | None = None,
-        clock: Callable[[], float] = time.perf_counter,
         stream: TextIO = sys.stderr,
         max_runs: int | None = None,
+        report_path: Path | None = None,
+        faults: FaultInjector | None = None,
+        timeout_factor: float = DEFAULT_TIMEOUT_FACTOR,
+        recover_cycles: int = RECOVER_CYCLES,
+        wall: Callable[[], float] = time.time,
     ) -> None:
-        if strategy not in STRATEGIES:
-            raise ValueError(strategy)
         self.bus = bus
         self.resolved = resolved
         self.codec = codec or Codec()
-        self.strategy = strategy
-        self.clock = clock
+        self.session = EcuSession(self.codec, strategy, timeout_factor, recover_cycles, faults)
         self.stream = stream
         self.max_runs = max_runs
-        self.core = make_core(strategy, self.codec)
+        self.report_path = report_path
+        self.wall = wall
         self.own_ids = {
             s.frame_id for s in self.codec.specs.values() if "ECU" in (s.msg.senders or [])
         }
-        self.run_id: int | None = None
-        self.state = 0  # EcuStatus_State: 0 idle, 1 ready, 2 running
-        self.runs_done = 0
         self._stop = False
-        self._pending: dict[str, Any] = {}
-        self._pending_counter: int | None = None
-        self.cmd_counter = 0
-        self.est_counter = 0
-        self.compute_s: list[float] = []
         self._last_status = -1.0
+        self.reports: list[dict[str, Any]] = []
+
+    @property
+    def strategy(self) -> str:
+        return self.session.strategy
 
     def stop(self) -> None:
         self._stop = True
@@ -119,134 +72,60 @@ class EcuNode:
     def _say(self, text: str) -> None:
         print(text, file=self.stream, flush=True)
 
-    def _send(self, msg: can.Message) -> None:
-        msg.timestamp = time.time()
-        try:
-            self.bus.send(msg)
-        except can.CanError as e:
-            raise BusError(f"ECU send failed on {self.resolved.interface}: {e}") from e
+    def _send(self, frames: list[can.Message]) -> None:
+        for msg in frames:
+            msg.timestamp = self.wall()
+            try:
+                self.bus.send(msg)
+            except can.CanError as e:
+                raise BusError(f"ECU send failed on {self.resolved.interface}: {e}") from e
 
-    def _status(self) -> None:
-        self._send(
-            self.codec.encode(
-                dbc.ECU_STATUS,
-                {
-                    "EcuStatus_State": self.state,
-                    "EcuStatus_Strategy": STRATEGIES.index(self.strategy),
-                    "EcuStatus_RunId": self.run_id if self.run_id is not None else 0,
-                },
+    def _after(self, state_before: int, runs_before: int) -> None:
+        s = self.session
+        if s.state == 1 and state_before != 1:
+            self._say(f"ecu: run {s.run_id}: ready ({s.strategy})")
+        if s.runs_done != runs_before:
+            rep = s.report()
+            self.reports.append(rep)
+            c = rep["compute_us"]
+            self._say(
+                f"ecu: run {s.run_id} {s.last_outcome} after {rep['cycles']} cycles; compute "
+                f"p50 {c['p50_us'] or 0:.0f} us, p99 {c['p99_us'] or 0:.0f} us; "
+                f"fail-safe events {len(rep['failsafe_events'])}"
             )
-        )
-        self._last_status = self.clock()
-
-    def _begin(self, run_id: int) -> None:
-        self.run_id = run_id
-        self.core.start()
-        self._pending.clear()
-        self._pending_counter = None
-        self.cmd_counter = 0
-        self.est_counter = 0
-        self.compute_s = []
-        self.state = 1
-        self._say(f"ecu: run {run_id}: ready ({self.strategy})")
-
-    def _end(self, how: str) -> None:
-        if self.state == 0:
-            return
-        c = np.array(self.compute_s) * 1e6
-        stats = (
-            f"compute p50 {np.percentile(c, 50):.0f} us, p99 {np.percentile(c, 99):.0f} us"
-            if c.size
-            else "no cycles"
-        )
-        self._say(f"ecu: run {self.run_id} {how} after {self.core.k} cycles; {stats}")
-        self.state = 0
-        self.runs_done += 1
-        if self.max_runs is not None and self.runs_done >= self.max_runs:
-            self._stop = True
-
-    def _cycle(self, t_rx: float) -> None:
-        p = self._pending
-        counter = self._pending_counter
-        assert counter is not None
-        inp = CycleInput(
-            p.get("omega"), p.get("a"), p.get("true_v_x"), p.get("true_theta")
-        )
-        out = self.core.cycle(inp)
-        k = self.core.k - 1
-        est_c = None
-        if k % EST_EVERY == 0:
-            est_c = self.est_counter
-            self.est_counter = (self.est_counter + 1) % 16
-        frames = encode_outputs(self.codec, out, self.cmd_counter, counter, est_c)
-        self.cmd_counter = (self.cmd_counter + 1) % 16
-        for f in frames:
-            self._send(f)
-        self.compute_s.append(self.clock() - t_rx)
-        self._pending = {}
-        self._pending_counter = None
-
-    def _handle(self, msg: can.Message, t_rx: float) -> None:
-        if msg.arbitration_id in self.own_ids or msg.is_error_frame:
-            return
-        try:
-            d = self.codec.decode(msg)
-        except FrameDecodeError as e:
-            log.debug("ignored frame: %s", e)
-            return
-        name, s = d.spec.name, d.signals
-        if name == dbc.BENCH_CTRL:
-            st, rid = int(s["BenchCtrl_State"]), int(s["BenchCtrl_RunId"])
-            if st == 1 and (rid != self.run_id or self.state == 0):
-                if self.state == 2:
-                    self._end("superseded")
-                self._begin(rid)
-                self._status()
-            elif st == 2 and rid == self.run_id and self.state == 1:
-                self.state = 2
-            elif st in (3, 4) and rid == self.run_id and self.state != 0:
-                self._end("finished" if st == 3 else "aborted by the plant")
-                self._status()
-            return
-        if self.state == 0:
-            return
-        if d.crc_ok is False:
-            return
-        if name == dbc.WHEEL_SPEED:
-            self._merge(d.counter, "omega", float(s["WheelSpeed_Omega"]))
-        elif name == dbc.LONG_ACCEL:
-            self._merge(d.counter, "a", float(s["LongAccel_Ax"]))
-        elif name == dbc.PLANT_TRUTH:
-            self._merge(d.counter, "true_v_x", float(s["PlantTruth_Vx"]))
-            self._pending["true_theta"] = float(s["PlantTruth_Theta"])
-        else:
-            return
-        self.state = 2
-        need = ("omega", "a", "true_v_x") if self.strategy == "oracle" else ("omega", "a")
-        if all(n in self._pending for n in need):
-            self._cycle(t_rx)
-
-    def _merge(self, counter: int | None, key: str, value: float) -> None:
-        if self._pending_counter is not None and counter != self._pending_counter:
-            self._pending = {}  # the rest of the previous cycle never came
-        self._pending_counter = counter
-        self._pending[key] = value
+            if self.report_path is not None:
+                self.report_path.write_text(json.dumps(rep, indent=2) + "\n", encoding="utf-8")
+            if self.max_runs is not None and s.runs_done >= self.max_runs:
+                self._stop = True
 
     def serve(self) -> int:
         """Serve until stopped; returns the number of finished runs."""
-        self._say(
-            f"ecu: {self.resolved.describe()}; strategy {self.strategy}; waiting for the plant"
-        )
+        s = self.session
+        self._say(f"ecu: {self.resolved.describe()}; strategy {s.strategy}; waiting for the plant")
         while not self._stop:
-            msg = self.bus.recv(timeout=0.05)
-            t_rx = self.clock()
+            wait = 0.0002 if (s.pending is not None and not s.lockstep) else 0.05
+            msg = self.bus.recv(timeout=wait)
+            now = self.wall()
+            before = (s.state, s.runs_done)
             if msg is not None:
-                self._handle(msg, t_rx)
-            if self.state != 2 and t_rx - self._last_status >= 0.1:
-                self._status()
-            elif self.state == 2 and t_rx - self._last_status >= 0.1:
-                self._status()
-        return self.runs_done
+                if msg.arbitration_id in self.own_ids or msg.is_error_frame:
+                    continue  # our own frames come back on udp_multicast
+                self._send(s.on_frame(msg, now))
+            else:
+                self._send(s.on_idle(now))
+            self._after(*before)
+            if s.kill_due:
+                self._say(f"ecu: fault injection: killing this process (SIGKILL) at run "
+                          f"time {s.core.t_s:.3f} s")
+                os.kill(os.getpid(), signal.SIGKILL)
+            if now - self._last_status >= 0.1:
+                self._send([s.status_frame()])
+                self._last_status = now
+        if s.state != 0:  # stopped mid-run: still leave the report behind
+            before = (s.state, s.runs_done)
+            s.end("stopped")
+            self._after(*before)
+        return s.runs_done
 
 
 def install_signal_handlers(node: EcuNode) -> None:

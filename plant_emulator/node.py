@@ -27,7 +27,10 @@ from abs_bench import __version__, dbc, metrics
 from abs_bench.bus import ResolvedBus
 from abs_bench.codec import Codec
 from abs_bench.errors import BusError, BusTimeoutError, FrameDecodeError
+from abs_bench.faults import FaultInjector
 from abs_bench.scenario import Scenario
+from abs_bench.supervision import DEFAULT_TIMEOUT_FACTOR, Supervisor
+from abs_bench.timing import BusLoadMeter, LatencyStats, bus_load_report
 from abs_bench.trace import TraceRecorder
 
 from .core import TRUTH_COLUMNS, PlantCore
@@ -52,8 +55,8 @@ STRATEGY_NAMES = ("ukf", "oracle", "locked", "vref")
 class PlantOptions:
     mode: str = "realtime"
     wait_ecu_s: float = 30.0
-    lockstep_timeout_s: float = 1.0
-    cmd_timeout_cycles: float = 3.0
+    lockstep_timeout_s: float = 0.5
+    timeout_factor: float = DEFAULT_TIMEOUT_FACTOR
     progress: bool = True
     run_id: int | None = None
 
@@ -69,11 +72,11 @@ class _Cmd:
 
 @dataclass
 class _Timing:
-    rtt_s: list[float] = field(default_factory=list)
+    rtt: LatencyStats = field(default_factory=LatencyStats)
     late: int = 0
     missing: int = 0
     fallback_cycles: int = 0
-    fallback_events: list[dict[str, float]] = field(default_factory=list)
+    fallback_events: list[dict[str, float | None]] = field(default_factory=list)
 
 
 def _fmt(v: Any) -> str:
@@ -96,6 +99,7 @@ class PlantNode:
         clock: Callable[[], float] = time.perf_counter,
         wall: Callable[[], float] = time.time,
         stream: TextIO = sys.stderr,
+        faults: FaultInjector | None = None,
     ) -> None:
         self.bus = bus
         self.resolved = resolved
@@ -123,16 +127,46 @@ class PlantNode:
         self.trace: TraceRecorder | None = None
         self.frames_rx = 0
         self.decode_errors = 0
+        self.faults = faults
+        self.sup = Supervisor(self.codec, [dbc.BRAKE_CMD], self.opt.timeout_factor)
+        self.load = BusLoadMeter(resolved.bitrate)
+        self.t0_epoch: float | None = None
+        self.running = False
+
+    def now_s(self, epoch: float | None = None) -> float:
+        """Manoeuvre time: simulated in lockstep, wall clock (frame timestamps) in real time."""
+        if self.opt.mode == "lockstep" or self.t0_epoch is None:
+            return self.core.t_s
+        return (epoch if epoch else self.wall()) - self.t0_epoch
+
+    def _meter(self, msg: can.Message) -> None:
+        if self.running:
+            t = self.core.t_s if self.opt.mode == "lockstep" else msg.timestamp
+            self.load.add(msg, timestamp=t)
 
     # ------------------------------------------------------------------ bus edge
-    def _send(self, name: str, signals: dict[str, Any], counter: int | None = None) -> None:
-        msg = self.codec.encode(name, signals, counter=counter, timestamp=self.wall())
+    def _send(self, name: str, signals: dict[str, Any], counter: int | None = None) -> bool:
+        """Encode and send; False when fault injection dropped or held the frame back."""
+        msg: can.Message | None = self.codec.encode(
+            name, signals, counter=counter, timestamp=self.wall()
+        )
+        if self.faults is not None and self.running:
+            assert msg is not None
+            msg = self.faults.apply(name, msg, self.core.t_s)
+        if msg is None:
+            return False
+        self._put(msg)
+        return True
+
+    def _put(self, msg: can.Message) -> None:
+        msg.timestamp = self.wall()
         try:
             self.bus.send(msg)
         except can.CanError as e:
-            raise BusError(f"send {name} failed on {self.resolved.interface}: {e}") from e
+            raise BusError(f"send failed on {self.resolved.interface}: {e}") from e
         if self.trace is not None:
             self.trace.log(msg, is_rx=False)
+        self._meter(msg)
 
     def _handle(self, msg: can.Message) -> None:
         if msg.arbitration_id in self.own_ids or msg.is_error_frame:
@@ -140,6 +174,7 @@ class PlantNode:
         self.frames_rx += 1
         if self.trace is not None:
             self.trace.log(msg)
+        self._meter(msg)
         try:
             d = self.codec.decode(msg)
         except FrameDecodeError as e:
@@ -148,7 +183,10 @@ class PlantNode:
             return
         name, s = d.spec.name, d.signals
         if name == dbc.BRAKE_CMD:
-            if d.crc_ok is False:
+            if not self.running:
+                return
+            verdict = self.sup.on_frame(msg, self.now_s(msg.timestamp), d)
+            if verdict is None or not verdict.usable:
                 return
             echo = int(s["BrakeCmd_EchoCounter"])
             self.cmd = _Cmd(
@@ -160,7 +198,7 @@ class PlantNode:
             )
             t_sent = self.send_time.pop(echo, None)
             if t_sent is not None:
-                self.timing.rtt_s.append(self.clock() - t_sent)
+                self.timing.rtt.add(self.clock() - t_sent)
         elif name == dbc.ECU_ESTIMATE:
             self.est = {
                 "vx_hat_mps": float(s["EcuEstimate_VxHat"]),
@@ -233,28 +271,38 @@ class PlantNode:
         rows: list[tuple[Any, ...]] = []
         t_start_wall = self.wall()
         aborted: str | None = None
+        wall_s = math.nan
         try:
             self.wait_for_ecu()
             send_truth = self.ecu_strategy == "oracle"
             self._bench_ctrl(2)
             lockstep = self.opt.mode == "lockstep"
+            self.running = True
             t0 = self.clock()
+            self.t0_epoch = self.wall()
+            self.sup.arm(0.0)
             next_progress = 0.0
             core = self.core
-            miss_streak = 0
+            cmd_sup = self.sup[dbc.BRAKE_CMD]
             while not core.finished:
                 k = core.k
                 c = k % 16
                 meas = core.sense()
                 self.send_time[c] = self.clock()
-                self._send(dbc.WHEEL_SPEED, {"WheelSpeed_Omega": meas.omega_radps}, counter=c)
-                self._send(dbc.LONG_ACCEL, {"LongAccel_Ax": meas.a_mps2}, counter=c)
+                # sensor frames; the ECU can answer at once only a cycle whose frames all went out
+                sent = self._send(dbc.LONG_ACCEL, {"LongAccel_Ax": meas.a_mps2}, counter=c)
                 if send_truth:
-                    self._send(
+                    sent &= self._send(
                         dbc.PLANT_TRUTH,
                         {"PlantTruth_Vx": core.state.v_x, "PlantTruth_Theta": core.road.theta},
                         counter=c,
                     )
+                sent &= self._send(
+                    dbc.WHEEL_SPEED, {"WheelSpeed_Omega": meas.omega_radps}, counter=c
+                )
+                if self.faults is not None:
+                    for held in self.faults.due(core.t_s):
+                        self._put(held)
                 if k % 100 == 0 and k:
                     self._bench_ctrl(2, k)
 
@@ -262,30 +310,36 @@ class PlantNode:
                     return self.cmd.echo == c and self.cmd.k_received >= k
 
                 if lockstep:
-                    wait = self.opt.lockstep_timeout_s if miss_streak < 3 else 0.0
-                    self._recv_until(self.clock() + wait, stop=answered)
+                    # wait for the answer unless none can come: frames lost, or ECU silent
+                    # (then pace at real time, so a live ECU is not flooded into a backlog)
+                    if sent and not cmd_sup.timed_out:
+                        self._recv_until(self.clock() + self.opt.lockstep_timeout_s, answered)
+                    else:
+                        self._recv_until(self.clock() + self.dt, answered)
                 else:
                     self._recv_until(t0 + (k + 1) * self.dt)
-                if answered():
-                    miss_streak = 0
-                else:
-                    miss_streak += 1
-                    if self.cmd.k_received >= 0 and self.cmd.k_received > k - 1:
-                        self.timing.late += 1
+                if not answered():
+                    if self.cmd.k_received == k:
+                        self.timing.late += 1  # an older cycle's answer came instead
                     else:
                         self.timing.missing += 1
-                # fresh enough: the last command arrived within the timeout
-                fresh = self.cmd.k_received >= 0 and (
-                    k - self.cmd.k_received < self.opt.cmd_timeout_cycles
-                )
+                t_now = core.t_s if lockstep else self.now_s()
+                self.sup.poll(t_now)
                 driver = core.driver_demand_next()
-                if fresh:
-                    request = min(driver, self.cmd.torque)
-                    source = "ecu"
-                else:
-                    request = driver
-                    source = "driver_fallback"
+                if cmd_sup.timed_out or self.cmd.k_received < 0:
+                    request, source = driver, "driver_fallback"
                     self.timing.fallback_cycles += 1
+                    if not self.timing.fallback_events or (
+                        self.timing.fallback_events[-1]["t_end"] is not None
+                    ):
+                        self.timing.fallback_events.append(
+                            {"t_start": round(core.t_s, 6), "t_end": None}
+                        )
+                else:
+                    request, source = min(driver, self.cmd.torque), "ecu"
+                    ev = self.timing.fallback_events
+                    if ev and ev[-1]["t_end"] is None:
+                        ev[-1]["t_end"] = round(core.t_s, 6)
                 row = (
                     *core.truth_row(self.cmd.torque, driver, source),
                     int(self.est_fresh),
@@ -312,26 +366,24 @@ class PlantNode:
             )
             rows.append(final)
             writer.writerow([_fmt(v) for v in final])
+            self.running = False
             self._bench_ctrl(3, core.k)
             self._bench_ctrl(3, core.k)
             wall_s = self.clock() - t0
         except KeyboardInterrupt:
             aborted = "interrupted"
-            wall_s = math.nan
             self._try_abort()
         except BusError as e:
             aborted = str(e)
-            wall_s = math.nan
             self._try_abort()
             raise
         finally:
+            self.running = False
             truth_f.close()
             if self.trace is not None:
                 self.trace.close()
             summary = self._summary(rows, wall_s, t_start_wall, aborted)
-            (self.out / "summary.json").write_text(
-                json.dumps(summary, indent=2, allow_nan=False) + "\n", encoding="utf-8"
-            )
+            write_summary(self.out, summary)
         return summary
 
     def _try_abort(self) -> None:
@@ -392,29 +444,41 @@ class PlantNode:
             )
             m = rm.to_dict()
         res.update(m)
-        rtt = np.array(self.timing.rtt_s) * 1e6
         cycles = len(rows)
+        tm = self.timing
         res.update(
             {
                 "cycles": cycles,
-                "late_commands": self.timing.late,
-                "missing_commands": self.timing.missing,
-                "late_command_share": (
-                    (self.timing.late + self.timing.missing) / cycles if cycles else None
-                ),
-                "fallback_cycles": self.timing.fallback_cycles,
+                "late_commands": tm.late + tm.missing,
+                "missing_commands": tm.missing,
+                "late_command_share": (tm.late + tm.missing) / cycles if cycles else None,
+                "fallback_cycles": tm.fallback_cycles,
                 "wall_time_s": None if not math.isfinite(wall_s) else round(wall_s, 3),
                 "realtime_factor": (
                     round(cycles * self.dt / wall_s, 3)
                     if math.isfinite(wall_s) and wall_s > 0
                     else None
                 ),
-                "rtt_us": {
-                    "count": int(rtt.size),
-                    "p50": float(np.percentile(rtt, 50)) if rtt.size else None,
-                    "p99": float(np.percentile(rtt, 99)) if rtt.size else None,
-                    "max": float(rtt.max()) if rtt.size else None,
+                "timing": {
+                    "plant": {
+                        "rtt_us": tm.rtt.summary(),
+                        "deadline_misses": tm.late + tm.missing,
+                        "late": tm.late,
+                        "missing": tm.missing,
+                        "fallback_cycles": tm.fallback_cycles,
+                        "fallback_events": tm.fallback_events,
+                        "supervision": self.sup.summary(),
+                        "timeout_factor": self.opt.timeout_factor,
+                    },
+                    "bus_load": bus_load_report(
+                        self.load,
+                        dbc.predicted_bus_load(
+                            self.codec.db, self.resolved.bitrate, self.ecu_strategy or "ukf"
+                        ),
+                    ),
+                    "bus_load_time_base": "simulated" if self.opt.mode == "lockstep" else "wall",
                 },
+                "faults": {"plant": self.faults.summary() if self.faults else None},
                 "frames_received": self.frames_rx,
                 "decode_errors": self.decode_errors,
                 "started_at_unix": round(t_start_wall, 3),
@@ -423,3 +487,10 @@ class PlantNode:
             }
         )
         return res
+
+
+def write_summary(out: Path, summary: dict[str, Any]) -> None:
+    """Write summary.json atomically, so a crash never leaves half a file."""
+    tmp = out / "summary.json.tmp"
+    tmp.write_text(json.dumps(summary, indent=2, allow_nan=False) + "\n", encoding="utf-8")
+    tmp.replace(out / "summary.json")
