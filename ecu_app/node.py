@@ -108,9 +108,14 @@ class EcuNode:
             now = self.wall()
             before = (s.state, s.runs_done)
             if msg is not None:
-                if msg.arbitration_id in self.own_ids or msg.is_error_frame:
-                    continue  # our own frames come back on udp_multicast
-                self._send(s.on_frame(msg, now))
+                batch = [msg]
+                if not s.lockstep:  # take the whole backlog, so the newest cycle wins
+                    while (more := self.bus.recv(timeout=0.0)) is not None:
+                        batch.append(more)
+                # our own frames come back on udp_multicast
+                batch = [m for m in batch
+                         if m.arbitration_id not in self.own_ids and not m.is_error_frame]
+                self._send(s.on_batch(batch, now))
             else:
                 self._send(s.on_idle(now))
             self._after(*before)

@@ -106,6 +106,7 @@ class EcuSession:
         self.t0_wall: float | None = None
         self.truth: tuple[float, float] | None = None
         self.kill_due = False
+        self._deferred: list[tuple[_Pending, float]] | None = None
 
     def start(self, run_id: int, lockstep: bool) -> None:
         self._reset_run()
@@ -247,7 +248,34 @@ class EcuSession:
         if p is None:
             return []
         self.pending = None
+        if self._deferred is not None:
+            self._deferred.append((p, ts))
+            return []
         return self._cycle(p, ts)
+
+    def on_batch(self, frames: list[can.Message], now: float) -> list[can.Message]:
+        """Real time, behind schedule: of the cycles in a backlog, run only the newest.
+
+        An ECU that works through a backlog in order answers every cycle late and never
+        catches up; like a real one, it uses the newest data. The cycles it skips coast on
+        prediction, and ``skipped_cycles`` in the report counts them.
+        """
+        if len(frames) == 1 or self.lockstep:
+            out: list[can.Message] = []
+            for f in frames:
+                out += self.on_frame(f, now)
+            return out
+        self._deferred = []
+        out = []
+        try:
+            for f in frames:
+                out += self.on_frame(f, now)
+        finally:
+            deferred, self._deferred = self._deferred, None
+        if deferred:
+            p, ts = deferred[-1]
+            out += self._cycle(p, ts)
+        return out
 
     def _cycle(self, p: _Pending, ts: float) -> list[can.Message]:
         t_start = time.perf_counter()
