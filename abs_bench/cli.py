@@ -155,7 +155,8 @@ def cmd_sil(a: argparse.Namespace) -> int:
 
     scn = scn_mod.load(a.scenario)  # fail early, before any process starts
     codec = Codec()
-    plant_faults, ecu_faults = [], []
+    plant_faults: list[str] = []
+    ecu_faults: list[str] = []
     for t in a.fault:
         spec = faults_mod.parse(t, codec)
         owner = "ECU" if spec.kind == "kill-ecu" else _sender(codec, spec.message)
@@ -172,12 +173,32 @@ def cmd_sil(a: argparse.Namespace) -> int:
     ecu_report.unlink(missing_ok=True)
     tf = ["--timeout-factor", str(a.timeout_factor)]
     ecu_cmd = [
-        *py, "ecu_app", *bus_argv, "--strategy", a.strategy, "--max-runs", "1",
-        "--report", str(ecu_report), *tf, *(x for f in ecu_faults for x in ("--fault", f)),
+        *py,
+        "ecu_app",
+        *bus_argv,
+        "--strategy",
+        a.strategy,
+        "--max-runs",
+        "1",
+        "--report",
+        str(ecu_report),
+        *tf,
+        *(x for f in ecu_faults for x in ("--fault", f)),
     ]
     plant_cmd = [
-        *py, "plant_emulator", *bus_argv, "--scenario", a.scenario, "--mode", a.mode,
-        "--out", str(out), "--wait-ecu", str(a.wait_ecu), "--no-table", *tf,
+        *py,
+        "plant_emulator",
+        *bus_argv,
+        "--scenario",
+        a.scenario,
+        "--mode",
+        a.mode,
+        "--out",
+        str(out),
+        "--wait-ecu",
+        str(a.wait_ecu),
+        "--no-table",
+        *tf,
         *(x for f in plant_faults for x in ("--fault", f)),
     ]
     if a.seed is not None:
@@ -188,8 +209,7 @@ def cmd_sil(a: argparse.Namespace) -> int:
         plant_cmd += ["--quiet"]
     kill_at = next((faults_mod.parse(f).at_s for f in ecu_faults if f.startswith("kill-ecu")), None)
     if kill_at is not None:
-        print(f"sil: fault injection will kill the ECU process at t = {kill_at} s",
-              file=sys.stderr)
+        print(f"sil: fault injection will kill the ECU process at t = {kill_at} s", file=sys.stderr)
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     with open(out / "ecu.log", "w", encoding="utf-8") as ecu_log:
         ecu = subprocess.Popen(ecu_cmd, stdout=ecu_log, stderr=subprocess.STDOUT, env=env)
@@ -218,8 +238,11 @@ def cmd_sil(a: argparse.Namespace) -> int:
     if ecu_report.exists():
         ecu_rep = json.loads(ecu_report.read_text(encoding="utf-8"))
     else:
-        ecu_rep = {"missing": True, "exit_code": ecu.returncode,
-                   "killed": ecu.returncode == -signal.SIGKILL}
+        ecu_rep = {
+            "missing": True,
+            "exit_code": ecu.returncode,
+            "killed": ecu.returncode == -signal.SIGKILL,
+        }
     summary["timing"]["ecu"] = ecu_rep
     summary["faults"]["ecu"] = ecu_rep.get("faults")
     if ecu_rep.get("killed"):
@@ -275,11 +298,15 @@ def format_timing(s: dict[str, Any]) -> list[str]:
     tm = s.get("timing") or {}
     plant, ecu = tm.get("plant") or {}, tm.get("ecu") or {}
     lines = ["timing:                    p50 us   p99 us  p99.9 us   max us   count"]
-    for label, d in (("  plant RTT sensor->cmd", plant.get("rtt_us")),
-                     ("  ECU compute per cycle", ecu.get("compute_us"))):
+    for label, d in (
+        ("  plant RTT sensor->cmd", plant.get("rtt_us")),
+        ("  ECU compute per cycle", ecu.get("compute_us")),
+    ):
         if d:
-            lines.append(f"{label:26s}{_us(d, 'p50_us')}   {_us(d, 'p99_us')}   "
-                         f"{_us(d, 'p999_us')}   {_us(d, 'max_us')}  {d.get('count', 0):6d}")
+            lines.append(
+                f"{label:26s}{_us(d, 'p50_us')}   {_us(d, 'p99_us')}   "
+                f"{_us(d, 'p999_us')}   {_us(d, 'max_us')}  {d.get('count', 0):6d}"
+            )
     lines.append(
         f"  deadline misses: plant {plant.get('deadline_misses')} "
         f"(late {plant.get('late')}, missing {plant.get('missing')}), "
@@ -288,9 +315,11 @@ def format_timing(s: dict[str, Any]) -> list[str]:
     bl = tm.get("bus_load") or {}
     if bl:
         meas = bl.get("measured_pct")
-        lines.append(f"  bus load: predicted {bl.get('predicted_pct', 0):.1f} %, measured "
-                     f"{'n/a' if meas is None else f'{meas:.1f} %'} "
-                     f"({tm.get('bus_load_time_base')} time)")
+        lines.append(
+            f"  bus load: predicted {bl.get('predicted_pct', 0):.1f} %, measured "
+            f"{'n/a' if meas is None else f'{meas:.1f} %'} "
+            f"({tm.get('bus_load_time_base')} time)"
+        )
     lines.append("supervision:               ok  crc  repeat  lost  seq  dlc  range  timeouts")
     sup = dict(plant.get("supervision") or {})
     sup.update(ecu.get("supervision") or {})
@@ -409,4 +438,3 @@ def entry(command: str) -> None:
 
 if __name__ == "__main__":
     sys.exit(main())
-

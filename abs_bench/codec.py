@@ -7,7 +7,7 @@ cantools leaves to the user: which signal is the counter, and the per-counter da
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, cast
 
 import can
 from cantools.autosar import compute_profile2_crc
@@ -145,11 +145,12 @@ class Codec:
             raise FrameDecodeError(f"unknown frame ID 0x{frame.arbitration_id:X}")
         data = bytes(frame.data)
         if len(data) != spec.dlc:
-            raise FrameDecodeError(
-                f"{spec.name}: DLC {len(data)} where the DBC says {spec.dlc}"
-            )
+            raise FrameDecodeError(f"{spec.name}: DLC {len(data)} where the DBC says {spec.dlc}")
         try:
-            signals = spec.msg.decode(data, decode_choices=False, scaling=True)
+            # one plain message decodes to a flat signal dict (cantools' type is wider)
+            signals = cast(
+                dict[str, Any], spec.msg.decode(data, decode_choices=False, scaling=True)
+            )
         except Exception as e:
             raise FrameDecodeError(f"{spec.name}: cannot decode {data.hex()}: {e}") from e
         crc_ok = None

@@ -94,7 +94,7 @@ def only_with(msg: Message) -> str:
 
 
 def frame_bits_worst(dlc: int, extended: bool = False) -> int:
-    """Classical CAN frame length with worst-case bit stuffing (SPEC 7): 55 + 10n bits (11-bit ID)."""
+    """Classical CAN frame bits with worst-case stuffing (SPEC 7): 55 + 10n for an 11-bit ID."""
     return (80 if extended else 55) + 10 * dlc
 
 
@@ -143,7 +143,10 @@ class BusLoad:
 
 
 def predicted_bus_load(
-    db: Database | None = None, bitrate: int = 500_000, strategy: str = "ukf", cycle_scale: float = 1.0
+    db: Database | None = None,
+    bitrate: int = 500_000,
+    strategy: str = "ukf",
+    cycle_scale: float = 1.0,
 ) -> BusLoad:
     """Load of every cyclic message at its DBC cycle time.
 
@@ -160,7 +163,11 @@ def predicted_bus_load(
         limited = only_with(m)
         rows.append(
             BusLoadRow(
-                m.name, m.frame_id, m.length, cyc, bits,
+                m.name,
+                m.frame_id,
+                m.length,
+                cyc,
+                bits,
                 100.0 * bits / (cyc / 1000.0) / bitrate,
                 counted=(limited == "" or limited == strategy),
             )

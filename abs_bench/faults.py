@@ -20,7 +20,7 @@ from __future__ import annotations
 import math
 import random
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, cast
 
 import can
 
@@ -173,8 +173,15 @@ class FaultInjector:
                 if s.kind != "stop" or hits == 0:  # a stop is one event, however long
                     self._record(s, t)
         if out is not None and spec_msg.counter_signal is not None:
-            self._last_counter[name] = out.data[1] & 0x0F if spec_msg.data_id_base is not None \
-                else int(spec_msg.msg.decode(bytes(out.data))[spec_msg.counter_signal])
+            self._last_counter[name] = (
+                out.data[1] & 0x0F
+                if spec_msg.data_id_base is not None
+                else int(
+                    cast(dict[str, Any], spec_msg.msg.decode(bytes(out.data)))[
+                        spec_msg.counter_signal
+                    ]
+                )
+            )
         return out
 
     def due(self, t: float) -> list[can.Message]:
@@ -210,7 +217,7 @@ def _with_data(frame: can.Message, data: bytearray) -> can.Message:
 def _out_of_range(codec: Codec, name: str, data: bytes) -> bytearray:
     """The payload with its first range-checked signal at the raw maximum (CRC recomputed)."""
     spec = codec.spec(name)
-    values = dict(spec.msg.decode(data, decode_choices=False))
+    values = cast(dict[str, Any], dict(spec.msg.decode(data, decode_choices=False)))
     skip = {spec.crc_signal, spec.counter_signal}
     for sig in spec.msg.signals:
         if sig.name in skip or sig.maximum is None:

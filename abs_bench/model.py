@@ -36,17 +36,17 @@ class Road(NamedTuple):
 
 def stribeck(v_r: F, vp: VehicleParams) -> F:
     """Normalised static friction phi(v_r), eq. 2."""
-    return vp.mu_c + (vp.mu_s - vp.mu_c) / (1.0 + (v_r / vp.v_s_mps) ** 2)  # type: ignore[return-value]
+    return vp.mu_c + (vp.mu_s - vp.mu_c) / (1.0 + (v_r / vp.v_s_mps) ** 2)
 
 
 def z_decay_rate(v_r: F, omega: F, theta: F, sigma0: F, vp: VehicleParams) -> F:
     """k in z' = v_r - k*z: the stiffness of the LuGre state [1/s]."""
-    return sigma0 * theta * np.abs(v_r) / stribeck(v_r, vp) + vp.kappa_per_m * vp.r_m * omega  # type: ignore[return-value]
+    return sigma0 * theta * np.abs(v_r) / stribeck(v_r, vp) + vp.kappa_per_m * vp.r_m * omega
 
 
 def z_rate(z: F, v_r: F, omega: F, theta: F, sigma0: F, vp: VehicleParams) -> F:
     """z' of eq. 1 (used by the stiff reference solver in the tests and by the observer)."""
-    return v_r - z_decay_rate(v_r, omega, theta, sigma0, vp) * z  # type: ignore[return-value]
+    return v_r - z_decay_rate(v_r, omega, theta, sigma0, vp) * z
 
 
 def _phi1(k: F, h: float) -> F:
@@ -55,7 +55,7 @@ def _phi1(k: F, h: float) -> F:
     small = kh < 1e-9
     safe_k = np.where(small, 1.0, k)
     out = np.where(small, h * (1.0 - 0.5 * kh), -np.expm1(-kh) / safe_k)
-    return out if isinstance(k, np.ndarray) else float(out)  # type: ignore[return-value]
+    return out if isinstance(k, np.ndarray) else float(out)
 
 
 def z_exact_step(
@@ -82,24 +82,24 @@ def z_exact_step(
 
 def friction_coefficient(z: F, sigma0: F) -> F:
     """mu = -sigma0*z (eq. 3); positive while braking."""
-    return -sigma0 * z  # type: ignore[return-value]
+    return -sigma0 * z
 
 
 def wheel_accel(mu: F, M_b: F, alpha_rad: float, vp: VehicleParams) -> F:
     """omega' of eq. 5 [rad/s^2]."""
-    return (vp.r_m * vp.m_kg * vp.g_mps2 * np.cos(alpha_rad) * mu - M_b) / vp.J_kgm2  # type: ignore[return-value]
+    return (vp.r_m * vp.m_kg * vp.g_mps2 * np.cos(alpha_rad) * mu - M_b) / vp.J_kgm2
 
 
 def vehicle_accel(mu: F, v_x: F, alpha_rad: float, vp: VehicleParams) -> F:
     """v_x' of eq. 6 [m/s^2]: the kinematic acceleration."""
     g = vp.g_mps2
-    return -g * np.cos(alpha_rad) * mu - g * np.sin(alpha_rad) - vp.C_w_per_m * v_x**2  # type: ignore[return-value]
+    return -g * np.cos(alpha_rad) * mu - g * np.sin(alpha_rad) - vp.C_w_per_m * v_x**2
 
 
 def slip(omega: F, v_x: F, vp: VehicleParams, v_min: float = 0.1) -> F:
     """Wheel slip lambda = -v_r/v_x (0 rolling, 1 locked); v_x floored to stay finite."""
     v = np.maximum(v_x, v_min)
-    return -(vp.r_m * omega - v_x) / v  # type: ignore[return-value]
+    return -(vp.r_m * omega - v_x) / v
 
 
 def steady_state_mu(lam: F, v_x: F, theta: F, sigma0: F, vp: VehicleParams) -> F:
@@ -107,7 +107,7 @@ def steady_state_mu(lam: F, v_x: F, theta: F, sigma0: F, vp: VehicleParams) -> F
     v_r = -lam * v_x
     omega = (v_x + v_r) / vp.r_m
     k = z_decay_rate(v_r, omega, theta, sigma0, vp)
-    return -sigma0 * v_r / k  # type: ignore[return-value]
+    return -sigma0 * v_r / k
 
 
 def plant_substep(
@@ -122,9 +122,13 @@ def plant_substep(
     r = vp.r_m
     omega, v_x, z = s
     v_r = r * omega - v_x
-    k = sigma0 * road.theta * abs(v_r) / (
-        vp.mu_c + (vp.mu_s - vp.mu_c) / (1.0 + (v_r / vp.v_s_mps) ** 2)
-    ) + vp.kappa_per_m * r * omega
+    k = (
+        sigma0
+        * road.theta
+        * abs(v_r)
+        / (vp.mu_c + (vp.mu_s - vp.mu_c) / (1.0 + (v_r / vp.v_s_mps) ** 2))
+        + vp.kappa_per_m * r * omega
+    )
     kh = k * h
     if kh < 1e-6:
         p1 = h * (1.0 - 0.5 * kh)

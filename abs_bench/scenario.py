@@ -137,7 +137,9 @@ def from_dict(data: dict[str, Any], src: str = "scenario") -> Scenario:
     steps = []
     raw_steps = plant.get("theta_steps", [])
     if not isinstance(raw_steps, list):
-        raise ConfigError(f"{src}: plant.theta_steps must be an array of tables [[plant.theta_steps]]")
+        raise ConfigError(
+            f"{src}: plant.theta_steps must be an array of tables [[plant.theta_steps]]"
+        )
     for i, st in enumerate(raw_steps):
         if not isinstance(st, dict):
             raise ConfigError(f"{src}: plant.theta_steps[{i}] must be a table")
@@ -148,7 +150,8 @@ def from_dict(data: dict[str, Any], src: str = "scenario") -> Scenario:
     accel_model = sensors.get("accel_model", "kinematic")
     if accel_model not in _ACCEL_MODELS:
         raise ConfigError(
-            f"{src}: sensors.accel_model must be one of {', '.join(_ACCEL_MODELS)}, got {accel_model!r}"
+            f"{src}: sensors.accel_model must be one of {', '.join(_ACCEL_MODELS)}, "
+            f"got {accel_model!r}"
         )
     kwargs: dict[str, Any] = {"theta_steps": tuple(steps)}
     for k in ("name", "duration_s", "description", "stop_speed_mps"):
@@ -182,10 +185,6 @@ def load(name_or_path: str) -> Scenario:
         raise ConfigError(f"{p}: not valid TOML: {e}") from e
     data.setdefault("name", p.stem)
     return from_dict(data, src=str(p))
-
-
-
-
 
 
 __all__ = ["BUILTIN", "Scenario", "ThetaStep", "from_dict", "load"]

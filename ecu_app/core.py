@@ -133,11 +133,17 @@ class EcuCore:
             # classic production reference speed: r*omega filtered, decay bounded by a_lim
             a = self.op.dt_s / (self.cp.vref_filter_tau_s + self.op.dt_s)
             self.omega_filt += a * (self.last_omega - self.omega_filt)
-            self.v_ref = max(vp.r_m * self.omega_filt, self.v_ref - self.cp.vref_a_lim_mps2 * self.op.dt_s)
+            self.v_ref = max(
+                vp.r_m * self.omega_filt, self.v_ref - self.cp.vref_a_lim_mps2 * self.op.dt_s
+            )
             v_ctrl, omega_ctrl = self.v_ref, self.omega_filt
             lambda_d = self.cp.vref_lambda_d
         out = self.ctrl.step(
-            self.t_s, omega_ctrl, v_ctrl, lambda_d, allow_abs=allow_abs and self.strategy != "locked"
+            self.t_s,
+            omega_ctrl,
+            v_ctrl,
+            lambda_d,
+            allow_abs=allow_abs and self.strategy != "locked",
         )
         # the command goes on the bus quantised; the observer must use what the plant gets
         self.last_torque = round(out.torque_Nm / self.torque_lsb) * self.torque_lsb

@@ -113,15 +113,20 @@ class EcuNode:
                     while (more := self.bus.recv(timeout=0.0)) is not None:
                         batch.append(more)
                 # our own frames come back on udp_multicast
-                batch = [m for m in batch
-                         if m.arbitration_id not in self.own_ids and not m.is_error_frame]
+                batch = [
+                    m
+                    for m in batch
+                    if m.arbitration_id not in self.own_ids and not m.is_error_frame
+                ]
                 self._send(s.on_batch(batch, now))
             else:
                 self._send(s.on_idle(now))
             self._after(*before)
             if s.kill_due:
-                self._say(f"ecu: fault injection: killing this process (SIGKILL) at run "
-                          f"time {s.core.t_s:.3f} s")
+                self._say(
+                    f"ecu: fault injection: killing this process (SIGKILL) at run "
+                    f"time {s.core.t_s:.3f} s"
+                )
                 os.kill(os.getpid(), signal.SIGKILL)
             if now - self._last_status >= 0.1:
                 self._send([s.status_frame()])

@@ -296,8 +296,11 @@ class EcuSession:
             if not have_y:
                 return []
             self.core.k = p.step  # keep the ECU's manoeuvre clock on the plant's cycles
-        self._update_mode(t, timed_out=any(s.timed_out for s in sups),
-                          invalid=any(s.state is not E2EState.VALID for s in sups))
+        self._update_mode(
+            t,
+            timed_out=any(s.timed_out for s in sups),
+            invalid=any(s.state is not E2EState.VALID for s in sups),
+        )
         allow_abs = self.mode == EcuState.DRIVER_BRAKE
         inp = CycleInput(
             v.get("omega") if have_y else None,
@@ -312,8 +315,10 @@ class EcuSession:
         if p.step % EST_EVERY == 0:
             est_c = self.est_counter
             self.est_counter = (self.est_counter + 1) % 16
-        frames = [(n, f) for n, f in encode_outputs(self.codec, out, status, self.cmd_counter,
-                                                    p.counter, est_c)]
+        frames = [
+            (n, f)
+            for n, f in encode_outputs(self.codec, out, status, self.cmd_counter, p.counter, est_c)
+        ]
         self.cmd_counter = (self.cmd_counter + 1) % 16
         send: list[can.Message] = []
         for name, f in frames:
@@ -354,26 +359,36 @@ def encode_outputs(
     """The frames one ECU cycle sends: the estimate (when due) first, then the command."""
     frames: list[tuple[str, can.Message]] = []
     if est_counter is not None:
-        frames.append((dbc.ECU_ESTIMATE, codec.encode(
-            dbc.ECU_ESTIMATE,
-            {
-                "EcuEstimate_VxHat": max(out.v_x_hat, 0.0),
-                "EcuEstimate_ThetaHat": out.theta_hat,
-                "EcuEstimate_Sigma0Hat": out.sigma0_hat,
-                "EcuEstimate_Slip": out.slip,
-                "EcuEstimate_LambdaD": out.lambda_d,
-                "EcuEstimate_Coasting": int(out.coasting),
-            },
-            counter=est_counter,
-        )))
-    frames.append((dbc.BRAKE_CMD, codec.encode(
-        dbc.BRAKE_CMD,
-        {
-            "BrakeCmd_EchoCounter": echo,
-            "BrakeCmd_Torque": out.torque_Nm if math.isfinite(out.torque_Nm) else 0.0,
-            "BrakeCmd_AbsActive": int(out.abs_active),
-            "BrakeCmd_Status": int(status),
-        },
-        counter=counter,
-    )))
+        frames.append(
+            (
+                dbc.ECU_ESTIMATE,
+                codec.encode(
+                    dbc.ECU_ESTIMATE,
+                    {
+                        "EcuEstimate_VxHat": max(out.v_x_hat, 0.0),
+                        "EcuEstimate_ThetaHat": out.theta_hat,
+                        "EcuEstimate_Sigma0Hat": out.sigma0_hat,
+                        "EcuEstimate_Slip": out.slip,
+                        "EcuEstimate_LambdaD": out.lambda_d,
+                        "EcuEstimate_Coasting": int(out.coasting),
+                    },
+                    counter=est_counter,
+                ),
+            )
+        )
+    frames.append(
+        (
+            dbc.BRAKE_CMD,
+            codec.encode(
+                dbc.BRAKE_CMD,
+                {
+                    "BrakeCmd_EchoCounter": echo,
+                    "BrakeCmd_Torque": out.torque_Nm if math.isfinite(out.torque_Nm) else 0.0,
+                    "BrakeCmd_AbsActive": int(out.abs_active),
+                    "BrakeCmd_Status": int(status),
+                },
+                counter=counter,
+            ),
+        )
+    )
     return frames

@@ -130,7 +130,20 @@ class PlantCore:
         mu = -self.scn.sigma0 * s.z
         lam = (s.v_x - self.vp.r_m * s.omega) / max(s.v_x, 0.1)
         return (
-            self.t_s, s.omega, s.v_x, s.z, mu, lam, self.road.theta, self.scn.sigma0,
-            self.true_accel(), self.distance, self.torque, torque_cmd, torque_driver,
-            self.last_meas.omega_radps, self.last_meas.a_mps2, source,
+            self.t_s,
+            s.omega,
+            s.v_x,
+            s.z,
+            mu,
+            lam,
+            self.road.theta,
+            self.scn.sigma0,
+            self.true_accel(),
+            self.distance,
+            self.torque,
+            torque_cmd,
+            torque_driver,
+            self.last_meas.omega_radps,
+            self.last_meas.a_mps2,
+            source,
         )

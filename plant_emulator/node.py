@@ -8,6 +8,7 @@ hardware rig would, counting the ticks whose answer was late or missing.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
 import logging
@@ -209,11 +210,14 @@ class PlantNode:
                 "est_coasting": float(s["EcuEstimate_Coasting"]),
             }
             self.est_fresh = True
-        elif name == dbc.ECU_STATUS:
-            if int(s["EcuStatus_RunId"]) == self.run_id and int(s["EcuStatus_State"]) >= 1:
-                self.ecu_ready = True
-                idx = int(s["EcuStatus_Strategy"])
-                self.ecu_strategy = STRATEGY_NAMES[idx] if idx < len(STRATEGY_NAMES) else None
+        elif (
+            name == dbc.ECU_STATUS
+            and int(s["EcuStatus_RunId"]) == self.run_id
+            and int(s["EcuStatus_State"]) >= 1
+        ):
+            self.ecu_ready = True
+            idx = int(s["EcuStatus_Strategy"])
+            self.ecu_strategy = STRATEGY_NAMES[idx] if idx < len(STRATEGY_NAMES) else None
 
     def _recv_until(self, deadline: float, stop: Callable[[], bool] | None = None) -> None:
         while True:
@@ -387,10 +391,8 @@ class PlantNode:
         return summary
 
     def _try_abort(self) -> None:
-        try:
+        with contextlib.suppress(Exception):  # best effort on the way out
             self._bench_ctrl(4, self.core.k)
-        except Exception:  # noqa: BLE001 - best effort on the way out
-            pass
 
     # ------------------------------------------------------------------ reporting
     def _say(self, text: str) -> None:
@@ -424,7 +426,10 @@ class PlantNode:
             arr = np.array([r[: col["cmd_source"]] for r in rows], dtype=float)
             fresh = np.array([r[col["est_fresh"]] for r in rows], dtype=bool)
             est = np.array(
-                [[r[col["vx_hat_mps"]], r[col["theta_hat"]], r[col["sigma0_hat_per_m"]]] for r in rows],
+                [
+                    [r[col["vx_hat_mps"]], r[col["theta_hat"]], r[col["sigma0_hat_per_m"]]]
+                    for r in rows
+                ],
                 dtype=float,
             )
             t = arr[:, col["t_s"]]

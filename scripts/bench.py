@@ -31,9 +31,11 @@ from plant_emulator.core import PlantCore
 
 def pct(samples: list[float]) -> dict[str, float]:
     a = np.asarray(samples) * 1e6
-    return {"p50_us": round(float(np.percentile(a, 50)), 1),
-            "p99_us": round(float(np.percentile(a, 99)), 1),
-            "max_us": round(float(a.max()), 1)}
+    return {
+        "p50_us": round(float(np.percentile(a, 50)), 1),
+        "p99_us": round(float(np.percentile(a, 99)), 1),
+        "max_us": round(float(a.max()), 1),
+    }
 
 
 def ecu_stages(cycles: int) -> dict[str, object]:
@@ -41,8 +43,9 @@ def ecu_stages(cycles: int) -> dict[str, object]:
     codec = Codec()
     plant = PlantCore(BUILTIN["high_mu"])
     core = make_core("ukf", codec)
-    st: dict[str, list[float]] = {k: [] for k in ("decode", "observer_control", "encode", "total",
-                                                 "plant_step")}
+    st: dict[str, list[float]] = {
+        k: [] for k in ("decode", "observer_control", "encode", "total", "plant_step")
+    }
     for k in range(cycles):
         m = plant.sense()
         ws = codec.encode(dbc.WHEEL_SPEED, {"WheelSpeed_Omega": m.omega_radps}, counter=k)
@@ -57,8 +60,13 @@ def ecu_stages(cycles: int) -> dict[str, object]:
         t3 = time.perf_counter()
         plant.advance(min(plant.driver_demand_next(), out.torque_Nm))
         t4 = time.perf_counter()
-        for key, v in (("decode", t1 - t0), ("observer_control", t2 - t1), ("encode", t3 - t2),
-                       ("total", t3 - t0), ("plant_step", t4 - t3)):
+        for key, v in (
+            ("decode", t1 - t0),
+            ("observer_control", t2 - t1),
+            ("encode", t3 - t2),
+            ("total", t3 - t0),
+            ("plant_step", t4 - t3),
+        ):
             st[key].append(v)
         if plant.finished:
             plant = PlantCore(BUILTIN["high_mu"])
@@ -101,14 +109,32 @@ def ukf_vs_filterpy(steps: int) -> dict[str, object]:
         t_ours.append(t1 - t0)
         t_ref.append(t2 - t1)
     o, r = pct(t_ours), pct(t_ref)
-    return {"numpy_ukf": o, "filterpy_ukf": r, "speedup_median": round(r["p50_us"] / o["p50_us"], 2)}
+    return {
+        "numpy_ukf": o,
+        "filterpy_ukf": r,
+        "speedup_median": round(r["p50_us"] / o["p50_us"], 2),
+    }
 
 
 def sil(mode: str, scenario: str, extra: list[str]) -> dict[str, object]:
     out = Path(tempfile.mkdtemp(prefix="abs-bench-"))
     port = random.randrange(46000, 47000)
-    cmd = [sys.executable, "-m", "abs_bench.cli", "sil", "--mode", mode, "--scenario", scenario,
-           "--out", str(out), "--quiet", "--bus-option", f"port={port}", *extra]
+    cmd = [
+        sys.executable,
+        "-m",
+        "abs_bench.cli",
+        "sil",
+        "--mode",
+        mode,
+        "--scenario",
+        scenario,
+        "--out",
+        str(out),
+        "--quiet",
+        "--bus-option",
+        f"port={port}",
+        *extra,
+    ]
     subprocess.run(cmd, check=True, capture_output=True)
     return dict(json.loads((out / "summary.json").read_text()))
 
@@ -120,22 +146,30 @@ def main() -> int:
     ap.add_argument("--out", type=Path)
     a = ap.parse_args()
     print("bench: ECU stages ...", file=sys.stderr)
-    res: dict[str, object] = {"machine": {"python": platform.python_version(),
-                                          "cpus": __import__("os").cpu_count()}}
+    res: dict[str, object] = {
+        "machine": {"python": platform.python_version(), "cpus": __import__("os").cpu_count()}
+    }
     res["ecu_cycle"] = ecu_stages(a.cycles)
     print("bench: UKF vs filterpy ...", file=sys.stderr)
     res["ukf_step"] = ukf_vs_filterpy(min(a.cycles, 2000))
     print("bench: lockstep sil high_mu ...", file=sys.stderr)
     s = sil("lockstep", "high_mu", [])
-    res["lockstep"] = {"scenario": "high_mu", "cycles": s["cycles"],
-                       "wall_time_s": s["wall_time_s"], "realtime_factor": s["realtime_factor"]}
+    res["lockstep"] = {
+        "scenario": "high_mu",
+        "cycles": s["cycles"],
+        "wall_time_s": s["wall_time_s"],
+        "realtime_factor": s["realtime_factor"],
+    }
     print(f"bench: realtime sil low_mu for {a.realtime_s} s ...", file=sys.stderr)
     s = sil("realtime", "low_mu", ["--duration", str(a.realtime_s)])
     t = s["timing"]
     res["realtime"] = {
-        "scenario": "low_mu", "cycles": s["cycles"],
-        "late_command_share": s["late_command_share"], "late": s["late_commands"],
-        "missing": s["missing_commands"], "rtt_us": t["plant"]["rtt_us"],
+        "scenario": "low_mu",
+        "cycles": s["cycles"],
+        "late_command_share": s["late_command_share"],
+        "late": s["late_commands"],
+        "missing": s["missing_commands"],
+        "rtt_us": t["plant"]["rtt_us"],
         "ecu_compute_us": t["ecu"].get("compute_us"),
         "stopping_distance_m": s["stopping_distance_m"],
     }

@@ -22,15 +22,30 @@ def abs_bench() -> str:
 def run_cli(*args: str, timeout: float = 300.0, cwd: Path | None = None):
     env = dict(os.environ)
     return subprocess.run(
-        [abs_bench(), *args], capture_output=True, text=True, timeout=timeout, env=env,
-        cwd=cwd, check=False,
+        [abs_bench(), *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env=env,
+        cwd=cwd,
+        check=False,
     )
 
 
 def sil(out: Path, port: int, *args: str, timeout: float = 300.0) -> dict[str, Any]:
     proc = run_cli(
-        "sil", "--mode", "lockstep", "--out", str(out), "--interface", "udp_multicast",
-        "--ignore-can-config", "--bus-option", f"port={port}", "--quiet", *args,
+        "sil",
+        "--mode",
+        "lockstep",
+        "--out",
+        str(out),
+        "--interface",
+        "udp_multicast",
+        "--ignore-can-config",
+        "--bus-option",
+        f"port={port}",
+        "--quiet",
+        *args,
         timeout=timeout,
     )
     assert proc.returncode == 0, proc.stdout + proc.stderr

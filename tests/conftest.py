@@ -22,7 +22,8 @@ def _no_leaked_threads():
     before = {t.ident for t in threading.enumerate()}
     yield
     leaked = [
-        t for t in threading.enumerate()
+        t
+        for t in threading.enumerate()
         if t.ident not in before and t.is_alive() and t.name.startswith("abs-bench")
     ]
     assert not leaked, f"threads left running: {leaked}"

@@ -6,7 +6,6 @@ import subprocess
 import sys
 
 import pytest
-
 from cli_helpers import run_cli
 
 
@@ -64,16 +63,32 @@ def test_unknown_interface():
 
 def test_socketcan_absent_is_a_clear_error():
     """On a kernel without SocketCAN the failure must say so, not skip or hang."""
-    proc = run_cli("ecu", "--interface", "socketcan", "--channel", "vcan_nonexistent",
-                   "--ignore-can-config", "--max-runs", "1")
+    proc = run_cli(
+        "ecu",
+        "--interface",
+        "socketcan",
+        "--channel",
+        "vcan_nonexistent",
+        "--ignore-can-config",
+        "--max-runs",
+        "1",
+    )
     line = one_line_error(proc)
     assert "cannot open socketcan channel vcan_nonexistent" in line
 
 
 def test_plant_alone_times_out_waiting_for_ecu(tmp_path, udp_port):
     proc = run_cli(
-        "plant", "--interface", "udp_multicast", "--ignore-can-config", "--bus-option",
-        f"port={udp_port}", "--wait-ecu", "0.5", "--out", str(tmp_path / "r"),
+        "plant",
+        "--interface",
+        "udp_multicast",
+        "--ignore-can-config",
+        "--bus-option",
+        f"port={udp_port}",
+        "--wait-ecu",
+        "0.5",
+        "--out",
+        str(tmp_path / "r"),
     )
     line = one_line_error(proc)
     assert "no ECU answered" in line
@@ -85,9 +100,19 @@ def test_plant_alone_times_out_waiting_for_ecu(tmp_path, udp_port):
 def test_sil_prints_summary_and_writes_run_folder(tmp_path, udp_port):
     out = tmp_path / "run"
     proc = run_cli(
-        "sil", "--mode", "lockstep", "--scenario", "high_mu", "--out", str(out),
-        "--interface", "udp_multicast", "--ignore-can-config",
-        "--bus-option", f"port={udp_port}", "--quiet",
+        "sil",
+        "--mode",
+        "lockstep",
+        "--scenario",
+        "high_mu",
+        "--out",
+        str(out),
+        "--interface",
+        "udp_multicast",
+        "--ignore-can-config",
+        "--bus-option",
+        f"port={udp_port}",
+        "--quiet",
     )
     assert proc.returncode == 0, proc.stderr
     assert "stopping distance" in proc.stdout
@@ -95,8 +120,16 @@ def test_sil_prints_summary_and_writes_run_folder(tmp_path, udp_port):
     for f in ("summary.json", "truth.csv", "trace.log", "ecu.log"):
         assert (out / f).stat().st_size > 0, f
     header = (out / "truth.csv").read_text().splitlines()[0].split(",")
-    for col in ("t_s", "v_x_mps", "omega_radps", "z_m", "torque_applied_Nm", "slip",
-                "vx_hat_mps", "theta_hat"):
+    for col in (
+        "t_s",
+        "v_x_mps",
+        "omega_radps",
+        "z_m",
+        "torque_applied_Nm",
+        "slip",
+        "vx_hat_mps",
+        "theta_hat",
+    ):
         assert col in header
     first = (out / "trace.log").read_text().splitlines()[0]
     assert first.startswith("(") and ") vcan0 " in first

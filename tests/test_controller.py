@@ -43,8 +43,9 @@ def test_bumpless_start_holds_the_applied_torque():
 def test_sign_more_slip_than_wanted_lowers_torque():
     c = make()
     _activate(c)
-    torques = [c.step(0.2 + k * 1e-3, 0.6 * 27.78 / VP.r_m, 27.78, 0.2).torque_Nm
-               for k in range(50)]
+    torques = [
+        c.step(0.2 + k * 1e-3, 0.6 * 27.78 / VP.r_m, 27.78, 0.2).torque_Nm for k in range(50)
+    ]
     assert torques[-1] < torques[0] < 2000.0
 
 

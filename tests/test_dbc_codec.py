@@ -1,4 +1,4 @@
-"""The DBC as the wire contract: it loads cleanly, fits the bus, and round-trips through cantools."""
+"""The DBC as the wire contract: it loads cleanly, fits the bus, round-trips through cantools."""
 
 import subprocess
 import sys
@@ -22,7 +22,9 @@ def codec():
 def test_cantools_dump_loads_without_warnings():
     proc = subprocess.run(
         [sys.executable, "-m", "cantools", "dump", str(dbc.dbc_path())],
-        capture_output=True, text=True, check=False,
+        capture_output=True,
+        text=True,
+        check=False,
     )
     assert proc.returncode == 0, proc.stderr
     assert proc.stderr.strip() == ""
@@ -41,16 +43,39 @@ def test_every_message_is_documented_and_cyclic(codec):
         for s in m.signals:
             assert s.comment, f"{m.name}.{s.name} has no comment"
             assert s.minimum is not None and s.maximum is not None, s.name
-            if not s.name.endswith(("_CRC", "_Counter", "EchoCounter", "_State", "_Status",
-                                    "_RunId", "_Step", "_Lockstep", "_Strategy", "Active",
-                                    "Coasting", "ThetaHat", "Theta", "Slip", "LambdaD")):
+            if not s.name.endswith(
+                (
+                    "_CRC",
+                    "_Counter",
+                    "EchoCounter",
+                    "_State",
+                    "_Status",
+                    "_RunId",
+                    "_Step",
+                    "_Lockstep",
+                    "_Strategy",
+                    "Active",
+                    "Coasting",
+                    "ThetaHat",
+                    "Theta",
+                    "Slip",
+                    "LambdaD",
+                )
+            ):
                 assert s.unit, f"{m.name}.{s.name} has no unit"
 
 
-CMD = {"BrakeCmd_Torque": 10.0, "BrakeCmd_AbsActive": 0, "BrakeCmd_Status": 1,
-       "BrakeCmd_EchoCounter": 0}
-PAYLOADS = {dbc.WHEEL_SPEED: {"WheelSpeed_Omega": 50.0}, dbc.LONG_ACCEL: {"LongAccel_Ax": -3.0},
-            dbc.BRAKE_CMD: CMD}
+CMD = {
+    "BrakeCmd_Torque": 10.0,
+    "BrakeCmd_AbsActive": 0,
+    "BrakeCmd_Status": 1,
+    "BrakeCmd_EchoCounter": 0,
+}
+PAYLOADS = {
+    dbc.WHEEL_SPEED: {"WheelSpeed_Omega": 50.0},
+    dbc.LONG_ACCEL: {"LongAccel_Ax": -3.0},
+    dbc.BRAKE_CMD: CMD,
+}
 
 
 def test_safety_frames_use_e2e_profile2(codec):
@@ -93,13 +118,19 @@ def test_round_trip_quantises_to_the_dbc_scale(codec):
     assert codec.decode(f).signals["LongAccel_Ax"] == pytest.approx(-9.877, abs=1e-9)
     f = codec.encode(
         dbc.BRAKE_CMD,
-        {"BrakeCmd_Torque": 1234.4, "BrakeCmd_AbsActive": 1, "BrakeCmd_Status": 2,
-         "BrakeCmd_EchoCounter": 9},
+        {
+            "BrakeCmd_Torque": 1234.4,
+            "BrakeCmd_AbsActive": 1,
+            "BrakeCmd_Status": 2,
+            "BrakeCmd_EchoCounter": 9,
+        },
         counter=5,
     )
     s = codec.decode(f).signals
     assert (s["BrakeCmd_Torque"], s["BrakeCmd_AbsActive"], s["BrakeCmd_EchoCounter"]) == (
-        1234, 1, 9
+        1234,
+        1,
+        9,
     )
 
 
@@ -124,7 +155,7 @@ def test_missing_or_broken_dbc_is_a_clear_error(tmp_path):
     with pytest.raises(DbcError, match="not found"):
         dbc.load_database(tmp_path / "nope.dbc")
     bad = tmp_path / "bad.dbc"
-    bad.write_text("VERSION \"x\"\nBO_ garbage\n")
+    bad.write_text('VERSION "x"\nBO_ garbage\n')
     with pytest.raises(DbcError, match="cannot load"):
         dbc.load_database(bad)
 

@@ -34,15 +34,26 @@ def bad(m: dict[str, Any]) -> dict[str, int]:
 @pytest.mark.slow
 def test_sensor_faults_are_detected_on_the_first_bad_frame(tmp_path, udp_port):
     s = sil(
-        tmp_path / "r", udp_port, "--scenario", "high_mu",
-        "--fault", "crc:ABS_WheelSpeed:at=0.8,count=1",
-        "--fault", "freeze:ABS_LongAccel:at=1.2,count=2",
-        "--fault", "range:ABS_WheelSpeed:at=1.6,count=1",
-        "--fault", "drop:ABS_LongAccel:at=2.0,burst=2",
+        tmp_path / "r",
+        udp_port,
+        "--scenario",
+        "high_mu",
+        "--fault",
+        "crc:ABS_WheelSpeed:at=0.8,count=1",
+        "--fault",
+        "freeze:ABS_LongAccel:at=1.2,count=2",
+        "--fault",
+        "range:ABS_WheelSpeed:at=1.6,count=1",
+        "--fault",
+        "drop:ABS_LongAccel:at=2.0,burst=2",
     )
     inj = s["faults"]["plant"]["counts"]
-    assert inj == {"crc:ABS_WheelSpeed": 1, "freeze:ABS_LongAccel": 2,
-                   "range:ABS_WheelSpeed": 1, "drop:ABS_LongAccel": 2}
+    assert inj == {
+        "crc:ABS_WheelSpeed": 1,
+        "freeze:ABS_LongAccel": 2,
+        "range:ABS_WheelSpeed": 1,
+        "drop:ABS_LongAccel": 2,
+    }
     ws, la = ecu_sup(s, "ABS_WheelSpeed"), ecu_sup(s, "ABS_LongAccel")
     assert bad(ws) == {"wrong_crc": 1, "out_of_range": 1}
     assert bad(la) == {"repeated": 2, "lost": 1}
@@ -61,8 +72,9 @@ def test_sensor_faults_are_detected_on_the_first_bad_frame(tmp_path, udp_port):
 
 @pytest.mark.slow
 def test_stopped_sensor_times_out_within_the_bound(tmp_path, udp_port):
-    s = sil(tmp_path / "r", udp_port, "--scenario", "high_mu",
-            "--fault", "stop:ABS_WheelSpeed:at=1.5")
+    s = sil(
+        tmp_path / "r", udp_port, "--scenario", "high_mu", "--fault", "stop:ABS_WheelSpeed:at=1.5"
+    )
     assert s["faults"]["plant"]["counts"] == {"stop:ABS_WheelSpeed": 1}
     (to,) = ecu_sup(s, "ABS_WheelSpeed")["timeouts"]
     assert 1.5 < to["t_detected"] <= 1.5 + FACTOR * DT + DT + 1e-9
@@ -74,9 +86,16 @@ def test_stopped_sensor_times_out_within_the_bound(tmp_path, udp_port):
 
 @pytest.mark.slow
 def test_command_faults_are_detected_by_the_plant(tmp_path, udp_port):
-    s = sil(tmp_path / "r", udp_port, "--scenario", "high_mu",
-            "--fault", "crc:ABS_BrakeCmd:at=1.0,count=2",
-            "--fault", "delay:ABS_BrakeCmd:ms=5,at=2.0,count=1")
+    s = sil(
+        tmp_path / "r",
+        udp_port,
+        "--scenario",
+        "high_mu",
+        "--fault",
+        "crc:ABS_BrakeCmd:at=1.0,count=2",
+        "--fault",
+        "delay:ABS_BrakeCmd:ms=5,at=2.0,count=1",
+    )
     assert s["faults"]["ecu"]["counts"] == {"crc:ABS_BrakeCmd": 2, "delay:ABS_BrakeCmd": 1}
     cmd = plant_sup(s)
     assert cmd["counts"]["wrong_crc"] == 2
@@ -108,9 +127,16 @@ def test_killed_ecu_plant_falls_back_and_finishes(tmp_path, udp_port):
 @pytest.mark.slow
 def test_five_percent_drops_cost_under_three_percent(tmp_path, udp_port):
     clean = sil(tmp_path / "clean", udp_port, "--scenario", "high_mu")
-    s = sil(tmp_path / "drops", udp_port + 1, "--scenario", "high_mu",
-            "--fault", "drop:ABS_WheelSpeed:share=0.05",
-            "--fault", "drop:ABS_LongAccel:share=0.05,seed=7")
+    s = sil(
+        tmp_path / "drops",
+        udp_port + 1,
+        "--scenario",
+        "high_mu",
+        "--fault",
+        "drop:ABS_WheelSpeed:share=0.05",
+        "--fault",
+        "drop:ABS_LongAccel:share=0.05,seed=7",
+    )
     injected = s["faults"]["plant"]["counts"]
     assert 0.03 * s["cycles"] < injected["drop:ABS_WheelSpeed"] < 0.07 * s["cycles"]
     for name in ("ABS_WheelSpeed", "ABS_LongAccel"):

@@ -25,7 +25,10 @@ def run_virtual(tmp_path, scenario="high_mu", strategy="ukf", name="run"):
     th.start()
     try:
         node = PlantNode(
-            plant_bus, resolved, BUILTIN[scenario], tmp_path / name,
+            plant_bus,
+            resolved,
+            BUILTIN[scenario],
+            tmp_path / name,
             PlantOptions(mode="lockstep", progress=False, run_id=7),
         )
         summary = node.run()
@@ -55,7 +58,9 @@ def test_closed_loop_on_virtual_bus(tmp_path):
 def test_lockstep_is_deterministic(tmp_path):
     a = run_virtual(tmp_path, name="a")
     b = run_virtual(tmp_path, name="b")
-    assert (tmp_path / "a" / "truth.csv").read_bytes() == (tmp_path / "b" / "truth.csv").read_bytes()
+    assert (tmp_path / "a" / "truth.csv").read_bytes() == (
+        tmp_path / "b" / "truth.csv"
+    ).read_bytes()
     keys = ("stopping_distance_m", "vx_error_rms_mps", "theta_settle_s", "peak_slip", "cycles")
     assert {k: a[k] for k in keys} == {k: b[k] for k in keys}
 

@@ -58,8 +58,14 @@ def test_plant_matches_radau(theta, level, alpha):
         return torque_at_cycle(int(math.floor(t / dt + 1e-9)))
 
     sol = solve_ivp(
-        _rhs, (0, T), [27.78 / VP.r_m, 27.78, 0.0], args=(piecewise, theta, alpha),
-        method="Radau", rtol=1e-9, atol=1e-12, max_step=5e-4,
+        _rhs,
+        (0, T),
+        [27.78 / VP.r_m, 27.78, 0.0],
+        args=(piecewise, theta, alpha),
+        method="Radau",
+        rtol=1e-9,
+        atol=1e-12,
+        max_step=5e-4,
     )
     omega_ref, v_ref, z_ref = sol.y[:, -1]
     assert abs(s.v_x - v_ref) < 5e-5
@@ -125,8 +131,17 @@ def test_actuator_limits_and_driver_ramp():
 
 @pytest.mark.parametrize(
     ("theta", "v", "expected"),
-    [(0.5, 15, 0.294), (1, 15, 0.200), (2, 15, 0.148), (4, 15, 0.113), (5, 15, 0.104),
-     (1, 10, 0.250), (1, 25, 0.157), (4, 10, 0.146), (4, 25, 0.083)],
+    [
+        (0.5, 15, 0.294),
+        (1, 15, 0.200),
+        (2, 15, 0.148),
+        (4, 15, 0.113),
+        (5, 15, 0.104),
+        (1, 10, 0.250),
+        (1, 25, 0.157),
+        (4, 10, 0.146),
+        (4, 25, 0.083),
+    ],
 )
 def test_slip_map_is_the_peak_of_the_steady_state_curve(theta, v, expected):
     lam = np.linspace(0.01, 0.6, 5901)

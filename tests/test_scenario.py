@@ -31,7 +31,12 @@ def write(tmp_path, text, name="s.toml"):
 
 def test_builtins_are_the_papers_six():
     assert set(scenario.BUILTIN) == {
-        "high_mu", "low_mu", "inclination", "sigma0_plus20", "mu_jump_down", "mu_jump_up"
+        "high_mu",
+        "low_mu",
+        "inclination",
+        "sigma0_plus20",
+        "mu_jump_down",
+        "mu_jump_up",
     }
     assert scenario.BUILTIN["low_mu"].theta == 4.0
     assert scenario.BUILTIN["inclination"].alpha_rad == 0.2
@@ -61,8 +66,11 @@ def test_every_key_is_optional(tmp_path):
         ("[sensors]\nseed = -1", "seed"),
         ("[sensors]\nomega_noise_std = 'high'", "must be a number"),
         ("[[plant.theta_steps]]\nt_s = 1.0", "needs both t_s and theta"),
-        ("[[plant.theta_steps]]\nt_s = 2.0\ntheta = 4\n[[plant.theta_steps]]\nt_s = 1.0\n"
-         "theta = 1", "increasing"),
+        (
+            "[[plant.theta_steps]]\nt_s = 2.0\ntheta = 4\n[[plant.theta_steps]]\nt_s = 1.0\n"
+            "theta = 1",
+            "increasing",
+        ),
         ("[sensors]\naccel_model = 'magic'", "accel_model"),
         ("name = [", "not valid TOML"),
     ],

@@ -7,12 +7,15 @@ These are the issue's quality bars: stopping distance within 1.5 % of the oracle
 from __future__ import annotations
 
 import pytest
-
 from cli_helpers import sil
 
 VX_RMS_MAX = {
-    "high_mu": 0.1, "inclination": 0.1, "sigma0_plus20": 0.1,
-    "low_mu": 0.25, "mu_jump_down": 0.25, "mu_jump_up": 0.25,
+    "high_mu": 0.1,
+    "inclination": 0.1,
+    "sigma0_plus20": 0.1,
+    "low_mu": 0.25,
+    "mu_jump_down": 0.25,
+    "mu_jump_up": 0.25,
 }
 
 
