@@ -93,6 +93,7 @@ def cmd_plant(a: argparse.Namespace) -> int:
                 wait_ecu_s=a.wait_ecu,
                 progress=not a.quiet,
                 timeout_factor=a.timeout_factor,
+                extra_logs=tuple(Path(x) for x in a.log),
             ),
             codec=codec,
             faults=faults,
@@ -207,6 +208,8 @@ def cmd_sil(a: argparse.Namespace) -> int:
         plant_cmd += ["--duration", str(a.duration)]
     if a.quiet:
         plant_cmd += ["--quiet"]
+    for x in a.log:
+        plant_cmd += ["--log", str(Path(x).resolve())]
     kill_at = next((faults_mod.parse(f).at_s for f in ecu_faults if f.startswith("kill-ecu")), None)
     if kill_at is not None:
         print(f"sil: fault injection will kill the ECU process at t = {kill_at} s", file=sys.stderr)
@@ -366,6 +369,13 @@ def build_parser() -> argparse.ArgumentParser:
         )
         sp.add_argument("-q", "--quiet", action="store_true", help="no progress lines")
         sp.add_argument("--no-table", action="store_true", help=argparse.SUPPRESS)
+        sp.add_argument(
+            "--log",
+            action="append",
+            default=[],
+            metavar="FILE",
+            help="also record every frame to FILE, format by suffix (.log .asc .blf .csv ...)",
+        )
 
     def common_args(sp: argparse.ArgumentParser) -> None:
         sp.add_argument(

@@ -16,23 +16,34 @@ from .errors import ConfigError
 
 
 class TraceRecorder:
-    """Write frames to a log file; ``label`` is the interface name candump would write."""
+    """Write frames to one or more log files; ``label`` is the interface name candump writes.
 
-    def __init__(self, path: Path, label: str = "vcan0", flush_every_s: float = 0.25) -> None:
-        try:
-            self.writer = can.Logger(str(path))
-        except ValueError as e:
-            raise ConfigError(f"cannot record to {path}: {e}") from e
-        self.path = path
+    The first path is the run's candump ``trace.log``; ``--log FILE`` adds another in any
+    format python-can writes (by suffix: .log, .asc, .blf, .csv, .trc, ...).
+    """
+
+    def __init__(
+        self, paths: Path | list[Path], label: str = "vcan0", flush_every_s: float = 0.25
+    ) -> None:
+        self.paths = [paths] if isinstance(paths, Path) else list(paths)
+        self.writers = []
+        for path in self.paths:
+            try:
+                self.writers.append(can.Logger(str(path)))
+            except (ValueError, OSError) as e:
+                raise ConfigError(f"cannot record to {path}: {e}") from e
         self.label = label
         self.flush_every_s = flush_every_s
         self._last_flush = time.monotonic()
         self.count = 0
+        self.error_frames = 0
 
     def log(self, msg: can.Message, is_rx: bool = True) -> None:
         msg.channel = self.label
         msg.is_rx = is_rx
-        self.writer.on_message_received(msg)
+        self.error_frames += int(msg.is_error_frame)
+        for w in self.writers:
+            w.on_message_received(msg)
         self.count += 1
         now = time.monotonic()
         if now - self._last_flush >= self.flush_every_s:
@@ -40,9 +51,12 @@ class TraceRecorder:
             self._last_flush = now
 
     def flush(self) -> None:
-        f = getattr(self.writer, "file", None)
-        if f is not None and not f.closed:
-            f.flush()
+        """Push text formats to disk; binary BLF is complete only after ``close()``."""
+        for w in self.writers:
+            f = getattr(w, "file", None)
+            if f is not None and not f.closed and hasattr(f, "flush"):
+                f.flush()
 
     def close(self) -> None:
-        self.writer.stop()
+        for w in self.writers:
+            w.stop()

@@ -77,8 +77,11 @@ class EcuNode:
             msg.timestamp = self.wall()
             try:
                 self.bus.send(msg)
-            except can.CanError as e:
-                raise BusError(f"ECU send failed on {self.resolved.interface}: {e}") from e
+            except (can.CanError, OSError) as e:
+                raise BusError(
+                    f"ECU send failed on {self.resolved.interface} {self.resolved.channel}: {e} "
+                    "(bus-off, no ACK from any node, or adapter unplugged?)"
+                ) from e
 
     def _after(self, state_before: int, runs_before: int) -> None:
         s = self.session
@@ -99,18 +102,40 @@ class EcuNode:
                 self._stop = True
 
     def serve(self) -> int:
-        """Serve until stopped; returns the number of finished runs."""
+        """Serve until stopped; returns the number of finished runs.
+
+        A bus failure ends the loop with BusError, after the current run's report is written.
+        """
+        try:
+            return self._serve()
+        finally:
+            s = self.session
+            if s.state != 0:  # stopped or failed mid-run: still leave the report behind
+                before = (s.state, s.runs_done)
+                s.end("stopped")
+                self._after(*before)
+
+    def _recv(self, timeout: float) -> can.Message | None:
+        try:
+            return self.bus.recv(timeout=timeout)
+        except (can.CanError, OSError) as e:
+            raise BusError(
+                f"ECU receive failed on {self.resolved.interface} {self.resolved.channel}: {e} "
+                "(adapter unplugged or bus-off?)"
+            ) from e
+
+    def _serve(self) -> int:
         s = self.session
         self._say(f"ecu: {self.resolved.describe()}; strategy {s.strategy}; waiting for the plant")
         while not self._stop:
             wait = 0.0002 if (s.pending is not None and not s.lockstep) else 0.05
-            msg = self.bus.recv(timeout=wait)
+            msg = self._recv(wait)
             now = self.wall()
             before = (s.state, s.runs_done)
             if msg is not None:
                 batch = [msg]
                 if not s.lockstep:  # take the whole backlog, so the newest cycle wins
-                    while (more := self.bus.recv(timeout=0.0)) is not None:
+                    while (more := self._recv(0.0)) is not None:
                         batch.append(more)
                 # our own frames come back on udp_multicast
                 batch = [
@@ -131,10 +156,6 @@ class EcuNode:
             if now - self._last_status >= 0.1:
                 self._send([s.status_frame()])
                 self._last_status = now
-        if s.state != 0:  # stopped mid-run: still leave the report behind
-            before = (s.state, s.runs_done)
-            s.end("stopped")
-            self._after(*before)
         return s.runs_done
 
 

@@ -60,6 +60,7 @@ class PlantOptions:
     timeout_factor: float = DEFAULT_TIMEOUT_FACTOR
     progress: bool = True
     run_id: int | None = None
+    extra_logs: tuple[Path, ...] = ()
 
 
 @dataclass
@@ -128,6 +129,7 @@ class PlantNode:
         self.trace: TraceRecorder | None = None
         self.frames_rx = 0
         self.decode_errors = 0
+        self.error_frames = 0
         self.faults = faults
         self.sup = Supervisor(self.codec, [dbc.BRAKE_CMD], self.opt.timeout_factor)
         self.load = BusLoadMeter(resolved.bitrate)
@@ -163,14 +165,22 @@ class PlantNode:
         msg.timestamp = self.wall()
         try:
             self.bus.send(msg)
-        except can.CanError as e:
-            raise BusError(f"send failed on {self.resolved.interface}: {e}") from e
+        except (can.CanError, OSError) as e:
+            raise BusError(
+                f"send failed on {self.resolved.interface} {self.resolved.channel}: {e} "
+                "(bus-off, no ACK from any node, or adapter unplugged?)"
+            ) from e
         if self.trace is not None:
             self.trace.log(msg, is_rx=False)
         self._meter(msg)
 
     def _handle(self, msg: can.Message) -> None:
-        if msg.arbitration_id in self.own_ids or msg.is_error_frame:
+        if msg.is_error_frame:
+            self.error_frames += 1
+            if self.trace is not None:
+                self.trace.log(msg)
+            return
+        if msg.arbitration_id in self.own_ids:
             return  # our own frames come back on udp_multicast; they are logged at send
         self.frames_rx += 1
         if self.trace is not None:
@@ -224,15 +234,16 @@ class PlantNode:
             if stop is not None and stop():
                 return
             remaining = deadline - self.clock()
-            if remaining <= 0:
-                # take what is already queued without blocking
-                msg = self.bus.recv(timeout=0.0)
-                if msg is None:
-                    return
-            else:
-                msg = self.bus.recv(timeout=remaining)
-                if msg is None:
-                    return
+            try:
+                # with no time left, still take what is already queued, without blocking
+                msg = self.bus.recv(timeout=max(remaining, 0.0))
+            except (can.CanError, OSError) as e:
+                raise BusError(
+                    f"receive failed on {self.resolved.interface} {self.resolved.channel}: {e} "
+                    "(adapter unplugged or bus-off?)"
+                ) from e
+            if msg is None:
+                return
             self._handle(msg)
 
     def _bench_ctrl(self, state: int, step: int = 0) -> None:
@@ -268,7 +279,7 @@ class PlantNode:
     def run(self) -> dict[str, Any]:
         self.out.mkdir(parents=True, exist_ok=True)
         label = self.resolved.channel if self.resolved.interface == "socketcan" else "vcan0"
-        self.trace = TraceRecorder(self.out / "trace.log", label=label)
+        self.trace = TraceRecorder([self.out / "trace.log", *self.opt.extra_logs], label=label)
         truth_f = open(self.out / "truth.csv", "w", newline="", encoding="utf-8")  # noqa: SIM115
         writer = csv.writer(truth_f, lineterminator="\n")
         writer.writerow((*TRUTH_COLUMNS, *EST_COLUMNS))
@@ -379,6 +390,7 @@ class PlantNode:
             self._try_abort()
         except BusError as e:
             aborted = str(e)
+            self._say(f"plant: {e}; the trace and summary are kept")
             self._try_abort()
             raise
         finally:
@@ -485,6 +497,7 @@ class PlantNode:
                 },
                 "faults": {"plant": self.faults.summary() if self.faults else None},
                 "frames_received": self.frames_rx,
+                "error_frames": self.error_frames,
                 "decode_errors": self.decode_errors,
                 "started_at_unix": round(t_start_wall, 3),
                 "software": {"abs_bench": __version__, "python-can": can.__version__},
