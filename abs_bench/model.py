@@ -49,13 +49,7 @@ def z_rate(z: F, v_r: F, omega: F, theta: F, sigma0: F, vp: VehicleParams) -> F:
     return v_r - z_decay_rate(v_r, omega, theta, sigma0, vp) * z
 
 
-def _phi1(k: F, h: float) -> F:
-    """(1 - exp(-k*h)) / k, continuous at k = 0 where it equals h."""
-    kh = np.asarray(k * h, dtype=float)
-    small = kh < 1e-9
-    safe_k = np.where(small, 1.0, k)
-    out = np.where(small, h * (1.0 - 0.5 * kh), -np.expm1(-kh) / safe_k)
-    return out if isinstance(k, np.ndarray) else float(out)
+_SERIES_BELOW = 1e-4  # k*h below which the series of g1, g2 is used (cancellation above)
 
 
 def z_exact_step(
@@ -64,19 +58,20 @@ def z_exact_step(
     """Exact solution of the linear z ODE over h for frozen v_r and omega.
 
     Returns (z at the end, mean of z over the step); the mean feeds the friction force of the
-    wheel and vehicle equations over the same sub-step.
+    wheel and vehicle equations over the same sub-step. With u = k*h,
+    z(h) = z*(1 - u*g1) + v_r*h*g1 and mean(z) = z*g1 + v_r*h*g2, where
+    g1 = (1 - e^-u)/u and g2 = (u - 1 + e^-u)/u^2; both have series for small u.
     """
-    k = z_decay_rate(v_r, omega, theta, sigma0, vp)
-    p1 = _phi1(k, h)
-    # z(t) = z*e^{-kt} + v_r*phi1(k,t); its mean over [0,h] is (z*p1 + v_r*(h - p1)/k) / h
-    z_end = z * (1.0 - k * p1) + v_r * p1
-    kh = np.asarray(k * h, dtype=float)
-    small = kh < 1e-6
-    safe_k = np.where(small, 1.0, k)
-    mean_v_term = np.where(small, 0.5 * h * (1.0 - kh / 3.0), (h - p1) / (safe_k * h))
-    z_mean = z * p1 / h + v_r * mean_v_term
-    if not isinstance(z_end, np.ndarray) and isinstance(z_mean, np.ndarray):
-        z_mean = float(z_mean)  # type: ignore[assignment]
+    u = z_decay_rate(v_r, omega, theta, sigma0, vp) * h
+    us = np.maximum(u, _SERIES_BELOW)
+    em = np.expm1(-us)
+    small = u < _SERIES_BELOW
+    g1 = np.where(small, 1.0 - u * (0.5 - u / 6.0), -em / us)
+    g2 = np.where(small, 0.5 - u * (1.0 / 6.0 - u / 24.0), (us + em) / (us * us))
+    z_end = z * (1.0 - u * g1) + v_r * h * g1
+    z_mean = z * g1 + v_r * h * g2
+    if not isinstance(u, np.ndarray):  # scalars in, scalars out
+        return float(z_end), float(z_mean)  # type: ignore[return-value]
     return z_end, z_mean  # type: ignore[return-value]
 
 
