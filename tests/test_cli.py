@@ -133,3 +133,46 @@ def test_sil_prints_summary_and_writes_run_folder(tmp_path, udp_port):
         assert col in header
     first = (out / "trace.log").read_text().splitlines()[0]
     assert first.startswith("(") and ") vcan0 " in first
+
+
+def test_plant_and_ecu_by_hand_serve_two_runs_in_either_order(tmp_path, udp_port):
+    """The ECU serves one manoeuvre after another; the plant may start first and wait."""
+    from cli_helpers import abs_bench
+
+    bus = [
+        "--interface",
+        "udp_multicast",
+        "--ignore-can-config",
+        "--bus-option",
+        f"port={udp_port}",
+    ]
+    plant_args = ["plant", "--mode", "lockstep", "--scenario", "high_mu", "--quiet", *bus]
+    # plant first: it waits for the ECU, saying so
+    plant1 = subprocess.Popen(
+        [abs_bench(), *plant_args, "--out", str(tmp_path / "a")],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    ecu = subprocess.Popen(
+        [abs_bench(), "ecu", *bus, "--max-runs", "2"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        out1, err1 = plant1.communicate(timeout=120)
+        assert plant1.returncode == 0, err1
+        assert "waiting up to" in err1
+        proc2 = run_cli(*plant_args, "--out", str(tmp_path / "b"), timeout=120)
+        assert proc2.returncode == 0, proc2.stderr
+        _, ecu_err = ecu.communicate(timeout=30)
+    finally:
+        for p in (plant1, ecu):
+            if p.poll() is None:
+                p.kill()
+    assert ecu.returncode == 0
+    assert ecu_err.count("finished after") == 2
+    a = (tmp_path / "a" / "truth.csv").read_bytes()
+    b = (tmp_path / "b" / "truth.csv").read_bytes()
+    assert a == b  # a fresh ECU state for every run: the second run equals the first
