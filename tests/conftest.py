@@ -14,7 +14,7 @@ ROOT = Path(__file__).resolve().parent.parent
 @pytest.fixture
 def udp_port() -> int:
     """A private udp_multicast port per test, so runs never hear each other."""
-    return random.randrange(40000, 60000)
+    return random.randrange(50000, 60000, 2)  # even: some tests use port + 1 too
 
 
 @pytest.fixture(autouse=True)
