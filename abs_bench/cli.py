@@ -18,7 +18,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from . import __version__
+from . import __version__, report
 from . import faults as faults_mod
 from .bus import BusConfig, open_bus, parse_bus_option, resolve
 from .codec import Codec
@@ -102,6 +102,7 @@ def cmd_plant(a: argparse.Namespace) -> int:
     finally:
         bus.shutdown()
     if not a.no_table:
+        _figures(out, a.no_plots)
         print(format_summary(summary, out))
     return 0 if summary.get("aborted") is None else 1
 
@@ -199,6 +200,7 @@ def cmd_sil(a: argparse.Namespace) -> int:
         "--wait-ecu",
         str(a.wait_ecu),
         "--no-table",
+        "--no-plots",
         *tf,
         *(x for f in plant_faults for x in ("--fault", f)),
     ]
@@ -253,8 +255,23 @@ def cmd_sil(a: argparse.Namespace) -> int:
     from plant_emulator.node import write_summary
 
     write_summary(out, summary)
+    _figures(out, a.no_plots)
     print(format_summary(summary, out))
     return rc
+
+
+def _figures(out: Path, no_plots: bool) -> None:
+    """The paper-style figures of a run; a plotting failure never loses the run's numbers."""
+    if no_plots:
+        return
+    from .plots import write_figures
+
+    try:
+        paths = write_figures(out)
+    except Exception as e:  # noqa: BLE001 - matplotlib raises many types; the run is kept
+        print(f"sil: figures not written: {e}", file=sys.stderr)
+        return
+    print(f"sil: figures {', '.join(p.name for p in paths)}", file=sys.stderr)
 
 
 def cmd_busload(a: argparse.Namespace) -> int:
@@ -370,6 +387,9 @@ def build_parser() -> argparse.ArgumentParser:
         sp.add_argument("-q", "--quiet", action="store_true", help="no progress lines")
         sp.add_argument("--no-table", action="store_true", help=argparse.SUPPRESS)
         sp.add_argument(
+            "--no-plots", action="store_true", help="skip the figures (fig_left/right.png)"
+        )
+        sp.add_argument(
             "--log",
             action="append",
             default=[],
@@ -419,6 +439,8 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("-b", "--bitrate", type=int, default=500_000)
     sp.add_argument("--strategy", choices=STRATEGIES, default="ukf")
     sp.set_defaults(func=cmd_busload)
+
+    report.add_subparser(sub)
     return p
 
 

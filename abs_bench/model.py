@@ -71,8 +71,8 @@ def z_exact_step(
     z_end = z * (1.0 - u * g1) + v_r * h * g1
     z_mean = z * g1 + v_r * h * g2
     if not isinstance(u, np.ndarray):  # scalars in, scalars out
-        return float(z_end), float(z_mean)  # type: ignore[return-value]
-    return z_end, z_mean  # type: ignore[return-value]
+        return float(z_end), float(z_mean)
+    return z_end, z_mean
 
 
 def friction_coefficient(z: F, sigma0: F) -> F:

@@ -14,6 +14,7 @@ import json
 import logging
 import math
 import random
+import shutil
 import sys
 import time
 from collections.abc import Callable
@@ -23,6 +24,7 @@ from typing import Any, TextIO
 
 import can
 import numpy as np
+from tqdm import tqdm
 
 from abs_bench import __version__, dbc, metrics
 from abs_bench.bus import ResolvedBus
@@ -56,7 +58,7 @@ STRATEGY_NAMES = ("ukf", "oracle", "locked", "vref")
 class PlantOptions:
     mode: str = "realtime"
     wait_ecu_s: float = 30.0
-    lockstep_timeout_s: float = 0.5
+    lockstep_timeout_s: float = 2.0  # wall; generous, a loaded machine can stall a process
     timeout_factor: float = DEFAULT_TIMEOUT_FACTOR
     progress: bool = True
     run_id: int | None = None
@@ -135,6 +137,8 @@ class PlantNode:
         self.load = BusLoadMeter(resolved.bitrate)
         self.t0_epoch: float | None = None
         self.running = False
+        self._bar: tqdm | None = None
+        self._next_line = 0.0
 
     def now_s(self, epoch: float | None = None) -> float:
         """Manoeuvre time: simulated in lockstep, wall clock (frame timestamps) in real time."""
@@ -297,6 +301,17 @@ class PlantNode:
             self.t0_epoch = self.wall()
             self.sup.arm(0.0)
             next_progress = 0.0
+            self._next_line = 0.0
+            if self.opt.progress and self.stream.isatty():
+                self._bar = tqdm(
+                    total=round(self.scn.v0_mps - self.scn.stop_speed_mps, 2),
+                    unit="m/s",
+                    desc="braking",
+                    file=self.stream,
+                    bar_format="{desc} {bar} {n:.1f}/{total:.1f} m/s shed{postfix}",
+                    # a pty may report 0 columns, which makes tqdm print nothing at all
+                    ncols=max(shutil.get_terminal_size().columns, 80),
+                )
             core = self.core
             cmd_sup = self.sup[dbc.BRAKE_CMD]
             while not core.finished:
@@ -369,7 +384,7 @@ class PlantNode:
                     truth_f.flush()
                 core.advance(request)
                 if self.opt.progress and core.t_s >= next_progress:
-                    next_progress += 0.5
+                    next_progress += 0.05
                     self._progress()
             # the final state (v_x below the stop speed) closes the record
             final = (
@@ -395,6 +410,8 @@ class PlantNode:
             raise
         finally:
             self.running = False
+            if self._bar is not None:
+                self._bar.close()
             truth_f.close()
             if self.trace is not None:
                 self.trace.close()
@@ -411,12 +428,21 @@ class PlantNode:
         print(text, file=self.stream, flush=True)
 
     def _progress(self) -> None:
+        """A live bar on a terminal (tqdm), plain lines twice per simulated second otherwise."""
         s = self.core.state
-        lam = (s.v_x - 0.3 * s.omega) / max(s.v_x, 0.1)
+        lam = (s.v_x - self.core.vp.r_m * s.omega) / max(s.v_x, 0.1)
         state = "ABS" if self.cmd.abs_active else "driver"
-        self._say(
-            f"plant: t={self.core.t_s:5.2f} s  v_x={s.v_x:6.2f} m/s  slip={lam:5.3f}  {state}"
-        )
+        if self._bar is not None:
+            self._bar.n = round(self.scn.v0_mps - s.v_x, 2)
+            self._bar.set_postfix_str(
+                f"t={self.core.t_s:5.2f} s v_x={s.v_x:5.2f} m/s slip={lam:5.3f} {state}",
+                refresh=True,
+            )
+        elif self.core.t_s >= self._next_line:
+            self._next_line += 0.5
+            self._say(
+                f"plant: t={self.core.t_s:5.2f} s  v_x={s.v_x:6.2f} m/s  slip={lam:5.3f}  {state}"
+            )
 
     def _summary(
         self, rows: list[tuple[Any, ...]], wall_s: float, t_start_wall: float, aborted: str | None
