@@ -18,7 +18,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from . import __version__, report
+from . import __version__, replay, report
 from . import faults as faults_mod
 from .bus import BusConfig, open_bus, parse_bus_option, resolve
 from .codec import Codec
@@ -441,6 +441,7 @@ def build_parser() -> argparse.ArgumentParser:
     sp.set_defaults(func=cmd_busload)
 
     report.add_subparser(sub)
+    replay.add_subparser(sub)
     return p
 
 
