@@ -32,6 +32,7 @@ from abs_bench.timing import LatencyStats
 from .core import STRATEGIES, CycleInput, EcuCore, EcuState
 
 RECOVER_CYCLES = 20
+MAX_RT_COAST = 2  # real time: missed cycles coasted at most, the rest skipped (clock jumps)
 EST_EVERY = 20  # ABS_EcuEstimate every 20 cycles (its GenMsgCycleTime / the loop's)
 
 
@@ -283,9 +284,15 @@ class EcuSession:
         # cycles between the last one run and this one got no frames at all: coast them
         gap = p.step - self.core.k
         if self.core.started and gap > 0:
-            for _ in range(gap):
-                self.core.cycle(CycleInput(None, None, *(self.truth or (None, None))), False)
-                self.skipped += 1
+            # cycles that got no frames at all coast on prediction, control unchanged. In real
+            # time a late ECU catches up by jumping its clock instead: coasting every missed
+            # cycle would cost more than it can afford and it would never catch up.
+            coast = gap if self.lockstep else min(gap, MAX_RT_COAST)
+            allow = self.mode == EcuState.DRIVER_BRAKE
+            for _ in range(coast):
+                self.core.cycle(CycleInput(None, None, *(self.truth or (None, None))), allow)
+            self.core.k = p.step
+            self.skipped += gap
         self.sup.poll(t)
         sups = [self.sup[n] for n in (dbc.WHEEL_SPEED, dbc.LONG_ACCEL)]
         v = p.values
