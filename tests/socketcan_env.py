@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import socket
 import sys
 import warnings
@@ -34,5 +35,6 @@ def skip_module_without_vcan0(module: str) -> None:
         return
     reason = f"no SocketCAN vcan0 on this host: {SKIP_HINT} ({why})"
     print(f"SKIP {module}: {reason}", file=sys.stderr)
-    warnings.warn(reason, stacklevel=2)
+    with contextlib.suppress(UserWarning):  # -W error must not turn the skip into a failure
+        warnings.warn(reason, stacklevel=2)
     pytest.skip(reason, allow_module_level=True)
