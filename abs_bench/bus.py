@@ -174,3 +174,25 @@ def open_bus(resolved: ResolvedBus) -> can.BusABC:
         ) from e
     log.info(resolved.describe())
     return bus
+
+
+def send_frame(bus: can.BusABC, resolved: ResolvedBus, msg: can.Message) -> None:
+    """``bus.send`` with hardware failures turned into one BusError that says what to check."""
+    try:
+        bus.send(msg)
+    except (can.CanError, OSError) as e:
+        raise BusError(
+            f"send failed on {resolved.interface} {resolved.channel}: {e} "
+            "(bus-off, no ACK from any node, or adapter unplugged?)"
+        ) from e
+
+
+def recv_frame(bus: can.BusABC, resolved: ResolvedBus, timeout: float) -> can.Message | None:
+    """``bus.recv`` with hardware failures turned into one BusError."""
+    try:
+        return bus.recv(timeout=timeout)
+    except (can.CanError, OSError) as e:
+        raise BusError(
+            f"receive failed on {resolved.interface} {resolved.channel}: {e} "
+            "(adapter unplugged or bus-off?)"
+        ) from e

@@ -617,28 +617,11 @@ def _bus_argv(a: argparse.Namespace) -> list[str]:
     return _bus_config(a).to_argv()
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m abs_bench.report``: the same subcommand, usable before or without the CLI."""
-    import logging
+def main(argv: list[str] | None = None) -> int:
+    """``python -m abs_bench.report``: the same as ``abs-bench report``."""
+    from .cli import main as cli_main
 
-    from .errors import AbsBenchError
-
-    p = argparse.ArgumentParser(prog="abs-bench")
-    p.add_argument("-d", "--debug", action="store_true", help="show tracebacks and debug logs")
-    sub = p.add_subparsers(dest="command", required=True)
-    add_subparser(sub)
-    a = p.parse_args(["report", *(sys.argv[1:] if argv is None else argv)])
-    logging.basicConfig(level=logging.DEBUG if a.debug else logging.WARNING)
-    try:
-        return int(a.func(a))
-    except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
-        return 130
-    except (AbsBenchError, OSError) as e:
-        if a.debug:
-            raise
-        print(f"error: {e}", file=sys.stderr)
-        return 1
+    return cli_main(["report", *(sys.argv[1:] if argv is None else argv)])
 
 
 __all__ = ["RunResult", "add_subparser", "cmd_report", "run_all", "write_results_csv"]

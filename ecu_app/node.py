@@ -19,9 +19,8 @@ from typing import Any, TextIO
 
 import can
 
-from abs_bench.bus import ResolvedBus
+from abs_bench.bus import ResolvedBus, recv_frame, send_frame
 from abs_bench.codec import Codec
-from abs_bench.errors import BusError
 from abs_bench.faults import FaultInjector
 from abs_bench.supervision import DEFAULT_TIMEOUT_FACTOR
 
@@ -75,13 +74,7 @@ class EcuNode:
     def _send(self, frames: list[can.Message]) -> None:
         for msg in frames:
             msg.timestamp = self.wall()
-            try:
-                self.bus.send(msg)
-            except (can.CanError, OSError) as e:
-                raise BusError(
-                    f"ECU send failed on {self.resolved.interface} {self.resolved.channel}: {e} "
-                    "(bus-off, no ACK from any node, or adapter unplugged?)"
-                ) from e
+            send_frame(self.bus, self.resolved, msg)
 
     def _after(self, state_before: int, runs_before: int) -> None:
         s = self.session
@@ -116,13 +109,7 @@ class EcuNode:
                 self._after(*before)
 
     def _recv(self, timeout: float) -> can.Message | None:
-        try:
-            return self.bus.recv(timeout=timeout)
-        except (can.CanError, OSError) as e:
-            raise BusError(
-                f"ECU receive failed on {self.resolved.interface} {self.resolved.channel}: {e} "
-                "(adapter unplugged or bus-off?)"
-            ) from e
+        return recv_frame(self.bus, self.resolved, timeout)
 
     def _serve(self) -> int:
         s = self.session

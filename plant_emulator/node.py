@@ -27,7 +27,7 @@ import numpy as np
 from tqdm import tqdm
 
 from abs_bench import __version__, dbc, metrics
-from abs_bench.bus import ResolvedBus
+from abs_bench.bus import ResolvedBus, recv_frame, send_frame
 from abs_bench.codec import Codec
 from abs_bench.errors import BusError, BusTimeoutError, FrameDecodeError
 from abs_bench.faults import FaultInjector
@@ -167,13 +167,7 @@ class PlantNode:
 
     def _put(self, msg: can.Message) -> None:
         msg.timestamp = self.wall()
-        try:
-            self.bus.send(msg)
-        except (can.CanError, OSError) as e:
-            raise BusError(
-                f"send failed on {self.resolved.interface} {self.resolved.channel}: {e} "
-                "(bus-off, no ACK from any node, or adapter unplugged?)"
-            ) from e
+        send_frame(self.bus, self.resolved, msg)
         if self.trace is not None:
             self.trace.log(msg, is_rx=False)
         self._meter(msg)
@@ -238,14 +232,8 @@ class PlantNode:
             if stop is not None and stop():
                 return
             remaining = deadline - self.clock()
-            try:
-                # with no time left, still take what is already queued, without blocking
-                msg = self.bus.recv(timeout=max(remaining, 0.0))
-            except (can.CanError, OSError) as e:
-                raise BusError(
-                    f"receive failed on {self.resolved.interface} {self.resolved.channel}: {e} "
-                    "(adapter unplugged or bus-off?)"
-                ) from e
+            # with no time left, still take what is already queued, without blocking
+            msg = recv_frame(self.bus, self.resolved, max(remaining, 0.0))
             if msg is None:
                 return
             self._handle(msg)
