@@ -30,6 +30,7 @@ BUS = ["--interface", "socketcan", "--channel", CHANNEL, "--ignore-can-config"]
 TIMEOUT = 1500.0
 FIXTURE = ROOT / "tests" / "files" / "high_mu_lockstep_candump.log"
 PLANT_IDS = ("080#", "100#", "101#", "300#")
+STRETCH = 30.0
 
 
 def oracle_distance(scenario: str) -> float:
@@ -154,8 +155,15 @@ def test_canplayer_drives_the_ecu_which_answers_as_recorded(tmp_path):
     t0 = float(lines[0].split(")")[0][1:])
     head = [ln for ln in lines if float(ln.split(")")[0][1:]) - t0 < 0.4 + 0.1]
     finished = next(ln for ln in reversed(lines) if ln.split()[2].startswith("080#0B"))
+    finished = f"({t0 + 0.6:.6f}){finished.split(')', 1)[1]}"  # right after the head
+    # canplayer keeps the recorded gaps; stretched 30x they suit the emulated CPU, which
+    # needs ~10 ms per ECU cycle (at 1 ms gaps the socket's receive buffer would overflow)
+    stretched = []
+    for ln in [*head, finished]:
+        ts, rest = ln.split(")", 1)
+        stretched.append(f"({t0 + STRETCH * (float(ts[1:]) - t0):.6f}){rest}")
     plant_only = tmp_path / "plant_only.log"
-    plant_only.write_text("".join([*head, finished]))  # close the run as the plant did
+    plant_only.write_text("".join(stretched))
     dump = Candump(tmp_path / "answers")
     ecu = subprocess.Popen(
         [abs_bench(), "ecu", *BUS, "--max-runs", "1"],
@@ -180,7 +188,7 @@ def test_canplayer_drives_the_ecu_which_answers_as_recorded(tmp_path):
         trace = dump.stop()
     assert "finished after" in out, out
     c = replay_is_identical(trace, tmp_path / "replay")
-    assert c["compared_total"] > 400
+    assert c["compared_total"] > 150  # ~200 cycles and 10 estimates in the first 0.4 s
 
 
 def test_realtime_on_vcan0_fills_the_timing_section_with_kernel_timestamps(tmp_path):
