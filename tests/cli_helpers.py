@@ -32,21 +32,18 @@ def run_cli(*args: str, timeout: float = 300.0, cwd: Path | None = None):
     )
 
 
-def sil(out: Path, port: int, *args: str, timeout: float = 300.0) -> dict[str, Any]:
+def sil_on(
+    out: Path, bus: list[str], *args: str, mode: str = "lockstep", timeout: float = 300.0
+) -> dict[str, Any]:
+    """``abs-bench sil`` on the given bus options; its summary.json."""
     proc = run_cli(
-        "sil",
-        "--mode",
-        "lockstep",
-        "--out",
-        str(out),
-        "--interface",
-        "udp_multicast",
-        "--ignore-can-config",
-        "--bus-option",
-        f"port={port}",
-        "--quiet",
-        *args,
-        timeout=timeout,
+        "sil", "--mode", mode, "--out", str(out), *bus, "--quiet", *args, timeout=timeout
     )
     assert proc.returncode == 0, proc.stdout + proc.stderr
-    return json.loads((out / "summary.json").read_text())
+    return dict(json.loads((out / "summary.json").read_text()))
+
+
+def sil(out: Path, port: int, *args: str, timeout: float = 300.0) -> dict[str, Any]:
+    """``abs-bench sil`` in lockstep on a private udp_multicast port."""
+    bus = ["--interface", "udp_multicast", "--ignore-can-config", "--bus-option", f"port={port}"]
+    return sil_on(out, bus, *args, timeout=timeout)

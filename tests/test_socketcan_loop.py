@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from cli_helpers import abs_bench, run_cli
+from cli_helpers import abs_bench, run_cli, sil_on
 from socketcan_env import CHANNEL, skip_module_without_vcan0
 
 skip_module_without_vcan0(__name__)
@@ -41,23 +41,8 @@ def oracle_distance(scenario: str) -> float:
     raise AssertionError(f"no oracle row for {scenario}")
 
 
-def sil(out: Path, *args: str) -> dict[str, Any]:
-    proc = run_cli(
-        "sil",
-        "--mode",
-        "lockstep",
-        "--out",
-        str(out),
-        *BUS,
-        "--quiet",
-        "--no-plots",
-        "--wait-ecu",
-        "600",
-        *args,
-        timeout=TIMEOUT,
-    )
-    assert proc.returncode == 0, proc.stdout + proc.stderr
-    return dict(json.loads((out / "summary.json").read_text()))
+def sil(out: Path, *args: str, mode: str = "lockstep") -> dict[str, Any]:
+    return sil_on(out, BUS, "--no-plots", "--wait-ecu", "600", *args, mode=mode, timeout=TIMEOUT)
 
 
 def wait_until(cond: Callable[[], bool], what: str, timeout: float = 120.0) -> None:
@@ -193,25 +178,7 @@ def test_canplayer_drives_the_ecu_which_answers_as_recorded(tmp_path):
 
 def test_realtime_on_vcan0_fills_the_timing_section_with_kernel_timestamps(tmp_path):
     out = tmp_path / "rt"
-    proc = run_cli(
-        "sil",
-        "--mode",
-        "realtime",
-        "--scenario",
-        "high_mu",
-        "--duration",
-        "1.0",
-        "--out",
-        str(out),
-        *BUS,
-        "--quiet",
-        "--no-plots",
-        "--wait-ecu",
-        "600",
-        timeout=TIMEOUT,
-    )
-    assert proc.returncode == 0, proc.stdout + proc.stderr
-    s = json.loads((out / "summary.json").read_text())
+    s = sil(out, "--scenario", "high_mu", "--duration", "1.0", mode="realtime")
     t = s["timing"]
     assert t["plant"]["rtt_us"]["count"] > 0
     assert t["ecu"]["compute_us"]["count"] > 0
