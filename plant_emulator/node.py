@@ -205,7 +205,10 @@ class PlantNode:
                 echo,
                 self.core.k,
             )
-            t_sent = self.send_time.pop(echo, None)
+            # the echo is 4 bits: the cycle answered is the latest one with that counter, so
+            # an ECU lagging by 16 cycles or more would read as 16 cycles less late
+            k_now = self.core.k
+            t_sent = self.send_time.pop(k_now - (k_now - echo) % 16, None)
             if t_sent is not None:
                 self.timing.rtt.add(self.clock() - t_sent)
         elif name == dbc.ECU_ESTIMATE:
@@ -306,7 +309,8 @@ class PlantNode:
                 k = core.k
                 c = k % 16
                 meas = core.sense()
-                self.send_time[c] = self.clock()
+                self.send_time[k] = self.clock()
+                self.send_time.pop(k - 64, None)
                 # sensor frames; the ECU can answer at once only a cycle whose frames all went out
                 sent = self._send(dbc.LONG_ACCEL, {"LongAccel_Ax": meas.a_mps2}, counter=c)
                 if send_truth:
