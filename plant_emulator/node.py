@@ -32,7 +32,7 @@ from abs_bench.codec import Codec
 from abs_bench.errors import BusError, BusTimeoutError, FrameDecodeError
 from abs_bench.faults import FaultInjector
 from abs_bench.scenario import Scenario
-from abs_bench.supervision import DEFAULT_TIMEOUT_FACTOR, Supervisor
+from abs_bench.supervision import DEFAULT_TIMEOUT_FACTOR, Outcome, Supervisor
 from abs_bench.timing import BusLoadMeter, LatencyStats, bus_load_report
 from abs_bench.trace import TraceRecorder
 
@@ -195,9 +195,18 @@ class PlantNode:
             if not self.running:
                 return
             verdict = self.sup.on_frame(msg, self.now_s(msg.timestamp), d)
-            if verdict is None or not verdict.usable:
+            if verdict is None or verdict.outcome not in (Outcome.OK, Outcome.LOST):
                 return
             echo = int(s["BrakeCmd_EchoCounter"])
+            # a frame that passed its checks has a round trip even while the E2E state
+            # recovers. The echo is 4 bits: the cycle answered is the latest one with that
+            # counter, so an ECU lagging by 16 cycles or more reads as 16 cycles less late.
+            k_now = self.core.k
+            t_sent = self.send_time.pop(k_now - (k_now - echo) % 16, None)
+            if t_sent is not None:
+                self.timing.rtt.add(self.clock() - t_sent)
+            if not verdict.usable:
+                return  # E2E state not VALID yet: do not act on it
             self.cmd = _Cmd(
                 float(s["BrakeCmd_Torque"]),
                 int(s["BrakeCmd_AbsActive"]),
@@ -205,12 +214,6 @@ class PlantNode:
                 echo,
                 self.core.k,
             )
-            # the echo is 4 bits: the cycle answered is the latest one with that counter, so
-            # an ECU lagging by 16 cycles or more would read as 16 cycles less late
-            k_now = self.core.k
-            t_sent = self.send_time.pop(k_now - (k_now - echo) % 16, None)
-            if t_sent is not None:
-                self.timing.rtt.add(self.clock() - t_sent)
         elif name == dbc.ECU_ESTIMATE:
             self.est = {
                 "vx_hat_mps": float(s["EcuEstimate_VxHat"]),
