@@ -22,13 +22,13 @@ from . import __version__, replay, report
 from . import faults as faults_mod
 from .bus import BusConfig, open_bus, parse_bus_option, resolve
 from .codec import Codec
+from .dbc import STRATEGIES
 from .errors import AbsBenchError, ConfigError
 from .faults import FaultInjector
 
 log = logging.getLogger(__name__)
 
 MODES = ("realtime", "lockstep")
-STRATEGIES = ("ukf", "oracle", "locked", "vref")
 
 
 def _add_bus_args(p: argparse.ArgumentParser) -> None:

@@ -29,6 +29,9 @@ PLANT_TRUTH = "ABS_PlantTruth"
 ECU_STATUS = "ABS_EcuStatus"
 REQUIRED = (BENCH_CTRL, WHEEL_SPEED, LONG_ACCEL, BRAKE_CMD, ECU_ESTIMATE, PLANT_TRUTH, ECU_STATUS)
 
+# ECU strategies, in the order of the DBC's EcuStatus_Strategy value table (a test checks it)
+STRATEGIES = ("ukf", "oracle", "locked", "vref")
+
 
 def dbc_path() -> Path:
     """The DBC in use: ``$ABS_BENCH_DBC`` if set, else the project's ``dbc/abs_bench.dbc``."""
@@ -96,11 +99,6 @@ def only_with(msg: Message) -> str:
 def frame_bits_worst(dlc: int, extended: bool = False) -> int:
     """Classical CAN frame bits with worst-case stuffing (SPEC 7): 55 + 10n for an 11-bit ID."""
     return (80 if extended else 55) + 10 * dlc
-
-
-def frame_bits_nominal(dlc: int, extended: bool = False) -> int:
-    """Classical CAN frame length without stuffing: 47 + 8n bits (11-bit ID)."""
-    return (67 if extended else 47) + 8 * dlc
 
 
 @dataclass(frozen=True)

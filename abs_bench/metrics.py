@@ -6,7 +6,6 @@ judge what actually crossed the wire, quantisation and latency included.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 
@@ -103,7 +102,3 @@ def compute(
     return RunMetrics(
         stop_d, stop_t, vx_rms, vx_max, theta_settle, theta_after, sigma0_err, lock_fraction, peak
     )
-
-
-def finite_or_none(x: float | None) -> float | None:
-    return None if x is None or not math.isfinite(x) else x

@@ -566,7 +566,7 @@ def _sides(codec: Codec) -> dict[int, str]:
 
 def detect_strategy(path: Path, codec: Codec) -> str | None:
     """The strategy the recorded ECU announced in its first ``ABS_EcuStatus``, if any."""
-    from ecu_app.core import STRATEGIES
+    from .dbc import STRATEGIES
 
     sid = codec.spec(dbc.ECU_STATUS).frame_id
     for msg in TraceReader(path, codec):
@@ -1043,7 +1043,8 @@ def play_onto_bus(
 # ---------------------------------------------------------------------------- CLI
 def add_subparser(subparsers: Any) -> None:
     """Register ``replay`` (cantools style: each subcommand module adds itself)."""
-    from .cli import STRATEGIES, _add_bus_args
+    from .cli import _add_bus_args
+    from .dbc import STRATEGIES
 
     p = subparsers.add_parser(
         "replay",

@@ -33,10 +33,10 @@ from typing import Any
 
 from . import scenario as scn_mod
 from .bus import BusConfig, resolve
+from .dbc import STRATEGIES
 from .errors import ConfigError
 
 MODES = ("realtime", "lockstep")
-STRATEGIES = ("ukf", "oracle", "locked", "vref")
 SCENARIOS = tuple(scn_mod.BUILTIN)
 
 

@@ -14,13 +14,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from abs_bench.dbc import STRATEGIES
 from abs_bench.errors import ConfigError, ObserverDivergedError
 from abs_bench.params import ControllerParams, ObserverParams
 
 from .controller import SlipController, reference_slip
 from .ukf import ConstrainedUKF
-
-STRATEGIES = ("ukf", "oracle", "locked", "vref")
 
 
 class EcuState(enum.IntEnum):

@@ -24,12 +24,13 @@ import can
 
 from abs_bench import dbc
 from abs_bench.codec import Codec
+from abs_bench.dbc import STRATEGIES
 from abs_bench.errors import FrameDecodeError
 from abs_bench.faults import FaultInjector
 from abs_bench.supervision import DEFAULT_TIMEOUT_FACTOR, E2EState, Supervisor
 from abs_bench.timing import LatencyStats
 
-from .core import STRATEGIES, CycleInput, EcuCore, EcuState
+from .core import CycleInput, EcuCore, EcuState
 
 RECOVER_CYCLES = 20
 MAX_RT_COAST = 2  # real time: missed cycles coasted at most, the rest skipped (clock jumps)

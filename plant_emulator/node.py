@@ -51,7 +51,6 @@ EST_COLUMNS = (
     "abs_active",
     "ecu_status",
 )
-STRATEGY_NAMES = ("ukf", "oracle", "locked", "vref")
 
 
 @dataclass
@@ -231,7 +230,7 @@ class PlantNode:
         ):
             self.ecu_ready = True
             idx = int(s["EcuStatus_Strategy"])
-            self.ecu_strategy = STRATEGY_NAMES[idx] if idx < len(STRATEGY_NAMES) else None
+            self.ecu_strategy = dbc.STRATEGIES[idx] if idx < len(dbc.STRATEGIES) else None
 
     def _recv_until(self, deadline: float, stop: Callable[[], bool] | None = None) -> None:
         while True:

@@ -163,3 +163,8 @@ def test_missing_or_broken_dbc_is_a_clear_error(tmp_path):
 def test_missing_signal_is_named(codec):
     with pytest.raises(FrameDecodeError, match="BrakeCmd_EchoCounter"):
         codec.encode(dbc.BRAKE_CMD, {"BrakeCmd_Torque": 1.0}, counter=0)
+
+
+def test_strategy_names_follow_the_dbc_value_table(codec):
+    sig = codec.spec(dbc.ECU_STATUS).msg.get_signal_by_name("EcuStatus_Strategy")
+    assert tuple(str(sig.choices[i]) for i in sorted(sig.choices)) == dbc.STRATEGIES
