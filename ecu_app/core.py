@@ -113,10 +113,7 @@ class EcuCore:
             self.omega_filt = y[0]
             coasting = False
         else:
-            try:
-                self.ukf.step(self.last_torque, y)
-            except ObserverDivergedError:
-                raise
+            self.ukf.step(self.last_torque, y)
             coasting = y is None
         x = self.ukf.x
         omega_hat, v_hat, a_hat, z_hat, theta_hat, sigma0_hat = (float(v) for v in x)

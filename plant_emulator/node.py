@@ -113,9 +113,8 @@ class PlantNode:
         self.clock = clock
         self.wall = wall
         self.stream = stream
-        self.core = PlantCore(scenario)
-        self.dt = self.codec.spec(dbc.WHEEL_SPEED).cycle_s
-        self.core.dt = self.dt
+        self.dt = self.codec.spec(dbc.WHEEL_SPEED).cycle_s  # the loop period is the DBC's
+        self.core = PlantCore(scenario, dt_s=self.dt)
         self.own_ids = {
             s.frame_id for s in self.codec.specs.values() if "Plant" in (s.msg.senders or [])
         }
