@@ -17,7 +17,9 @@ from cantools.database.can import Database, Message
 from .errors import DbcError
 
 DBC_ENV = "ABS_BENCH_DBC"
-_DEFAULT_DBC = Path(__file__).resolve().parent.parent / "dbc" / "abs_bench.dbc"
+# shipped inside the package, so an installed wheel finds it; ``dbc/abs_bench.dbc`` at the top
+# of the checkout is the copy users open, and a test keeps the two identical
+_DEFAULT_DBC = Path(__file__).resolve().parent / "data" / "abs_bench.dbc"
 
 # Message names the bench relies on; the DBC decides their IDs, layout and cycle times.
 BENCH_CTRL = "ABS_BenchCtrl"
@@ -29,12 +31,9 @@ PLANT_TRUTH = "ABS_PlantTruth"
 ECU_STATUS = "ABS_EcuStatus"
 REQUIRED = (BENCH_CTRL, WHEEL_SPEED, LONG_ACCEL, BRAKE_CMD, ECU_ESTIMATE, PLANT_TRUTH, ECU_STATUS)
 
-# ECU strategies, in the order of the DBC's EcuStatus_Strategy value table (a test checks it)
-STRATEGIES = ("ukf", "oracle", "locked", "vref")
-
 
 def dbc_path() -> Path:
-    """The DBC in use: ``$ABS_BENCH_DBC`` if set, else the project's ``dbc/abs_bench.dbc``."""
+    """The DBC in use: ``$ABS_BENCH_DBC`` if set, else the one shipped in the package."""
     return Path(os.environ.get(DBC_ENV, _DEFAULT_DBC))
 
 
@@ -171,3 +170,5 @@ def predicted_bus_load(
             )
         )
     return BusLoad(bitrate, strategy, tuple(rows))
+
+STRATEGIES = ("ukf", "oracle", "locked", "vref")  # TEMP-MERGE: moved to protocol

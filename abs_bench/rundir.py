@@ -15,6 +15,10 @@ import os
 from pathlib import Path
 from typing import IO, Any
 
+import numpy as np
+
+from . import metrics
+
 TRUTH_COLUMNS = (
     "t_s",
     "omega_radps",
@@ -152,3 +156,33 @@ def _finite(v: Any) -> Any:
     if isinstance(v, list | tuple):
         return [_finite(x) for x in v]
     return v
+
+
+def run_metrics(
+    rows: list[tuple[Any, ...]], sigma0: float, jump_times: list[float], stop_speed: float
+) -> dict[str, Any]:
+    """SPEC 6 metrics from the truth rows (``COLUMNS`` order) and the estimates heard."""
+    if not rows:
+        return {}
+    col = {n: i for i, n in enumerate(COLUMNS)}
+    n_num = col["cmd_source"]
+    arr = np.array([r[:n_num] for r in rows], dtype=float)
+    fresh = np.array([r[col["est_fresh"]] for r in rows], dtype=bool)
+    est_cols = [col["vx_hat_mps"], col["theta_hat"], col["sigma0_hat_per_m"]]
+    est = np.array([[r[i] for i in est_cols] for r in rows], dtype=float)
+    t = arr[:, col["t_s"]]
+    m = metrics.compute(
+        t,
+        arr[:, col["v_x_mps"]],
+        arr[:, col["distance_m"]],
+        arr[:, col["slip"]],
+        arr[:, col["theta"]],
+        sigma0,
+        t[fresh],
+        est[fresh, 0],
+        est[fresh, 1],
+        est[fresh, 2],
+        jump_times,
+        stop_speed,
+    )
+    return m.to_dict()

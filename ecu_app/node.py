@@ -7,7 +7,6 @@ announces a new run, and writes each run's report (supervision, timing, fail-saf
 
 from __future__ import annotations
 
-import json
 import logging
 import os
 import signal
@@ -19,9 +18,12 @@ from typing import Any, TextIO
 
 import can
 
-from abs_bench.bus import ResolvedBus, recv_frame, send_frame
+from abs_bench.bus import ResolvedBus
 from abs_bench.codec import Codec
 from abs_bench.faults import FaultInjector
+from abs_bench.port import Port
+from abs_bench.protocol import EcuStatusState
+from abs_bench.rundir import write_json_atomic
 from abs_bench.supervision import DEFAULT_TIMEOUT_FACTOR
 
 from .session import RECOVER_CYCLES, EcuSession
@@ -46,17 +48,16 @@ class EcuNode:
         recover_cycles: int = RECOVER_CYCLES,
         wall: Callable[[], float] = time.time,
     ) -> None:
-        self.bus = bus
         self.resolved = resolved
         self.codec = codec or Codec()
-        self.session = EcuSession(self.codec, strategy, timeout_factor, recover_cycles, faults)
+        self.session = EcuSession(self.codec, strategy, timeout_factor, recover_cycles)
+        self.faults = faults
+        self.port = Port(bus, resolved, self.codec, "ECU", faults=faults, wall=wall)
+        self.port.fault_time = lambda: self.session.t_last
         self.stream = stream
         self.max_runs = max_runs
         self.report_path = report_path
         self.wall = wall
-        self.own_ids = {
-            s.frame_id for s in self.codec.specs.values() if "ECU" in (s.msg.senders or [])
-        }
         self._stop = False
         self._last_status = -1.0
         self.reports: list[dict[str, Any]] = []
@@ -72,16 +73,17 @@ class EcuNode:
         print(text, file=self.stream, flush=True)
 
     def _send(self, frames: list[can.Message]) -> None:
-        for msg in frames:
-            msg.timestamp = self.wall()
-            send_frame(self.bus, self.resolved, msg)
+        self.port.send_all(frames)
 
     def _after(self, state_before: int, runs_before: int) -> None:
         s = self.session
-        if s.state == 1 and state_before != 1:
+        ready = EcuStatusState.READY
+        if s.state == ready and state_before != ready:
+            self.port.faults_on = True
             self._say(f"ecu: run {s.run_id}: ready ({s.strategy})")
         if s.runs_done != runs_before:
-            rep = s.report()
+            self.port.faults_on = False
+            rep = {**s.report(), "faults": self.faults.summary() if self.faults else None}
             self.reports.append(rep)
             c = rep["compute_us"]
             self._say(
@@ -90,7 +92,7 @@ class EcuNode:
                 f"fail-safe events {len(rep['failsafe_events'])}"
             )
             if self.report_path is not None:
-                self.report_path.write_text(json.dumps(rep, indent=2) + "\n", encoding="utf-8")
+                write_json_atomic(self.report_path, rep)
             if self.max_runs is not None and s.runs_done >= self.max_runs:
                 self._stop = True
 
@@ -103,38 +105,31 @@ class EcuNode:
             return self._serve()
         finally:
             s = self.session
-            if s.state != 0:  # stopped or failed mid-run: still leave the report behind
+            if s.state != EcuStatusState.IDLE:  # stopped or failed mid-run: leave the report
                 before = (s.state, s.runs_done)
                 s.end("stopped")
                 self._after(*before)
-
-    def _recv(self, timeout: float) -> can.Message | None:
-        return recv_frame(self.bus, self.resolved, timeout)
 
     def _serve(self) -> int:
         s = self.session
         self._say(f"ecu: {self.resolved.describe()}; strategy {s.strategy}; waiting for the plant")
         while not self._stop:
             wait = 0.0002 if (s.pending is not None and not s.lockstep) else 0.05
-            msg = self._recv(wait)
+            msg = self.port.recv(wait)
             now = self.wall()
             before = (s.state, s.runs_done)
             if msg is not None:
                 batch = [msg]
                 if not s.lockstep:  # take the whole backlog, so the newest cycle wins
-                    while (more := self._recv(0.0)) is not None:
-                        batch.append(more)
-                # our own frames come back on udp_multicast
-                batch = [
-                    m
-                    for m in batch
-                    if m.arbitration_id not in self.own_ids and not m.is_error_frame
-                ]
+                    batch += self.port.drain()
+                batch = [m for m in batch if not m.is_error_frame]
                 self._send(s.on_batch(batch, now))
             else:
                 self._send(s.on_idle(now))
+            self.port.release_held()
             self._after(*before)
-            if s.kill_due:
+            kill = self.faults.kill_at_s if self.faults else None
+            if kill is not None and s.state == EcuStatusState.RUNNING and s.t_last >= kill:
                 self._say(
                     f"ecu: fault injection: killing this process (SIGKILL) at run "
                     f"time {s.core.t_s:.3f} s"

@@ -24,17 +24,23 @@ import can
 
 from abs_bench import dbc
 from abs_bench.codec import Codec
-from abs_bench.dbc import STRATEGIES
-from abs_bench.errors import FrameDecodeError
-from abs_bench.faults import FaultInjector
+from abs_bench.errors import ConfigError, FrameDecodeError
+from abs_bench.protocol import (
+    STRATEGIES,
+    BenchState,
+    BrakeStatus,
+    EcuStatusState,
+    ManoeuvreClock,
+    Periods,
+    counter_step,
+)
 from abs_bench.supervision import DEFAULT_TIMEOUT_FACTOR, E2EState, Supervisor
 from abs_bench.timing import LatencyStats
 
-from .core import CycleInput, EcuCore, EcuState
+from .core import CycleInput, EcuCore
 
 RECOVER_CYCLES = 20
 MAX_RT_COAST = 2  # real time: missed cycles coasted at most, the rest skipped (clock jumps)
-EST_EVERY = 20  # ABS_EcuEstimate every 20 cycles (its GenMsgCycleTime / the loop's)
 
 
 def quantisation_var(codec: Codec) -> tuple[float, float]:
@@ -67,22 +73,21 @@ class EcuSession:
         strategy: str = "ukf",
         timeout_factor: float = DEFAULT_TIMEOUT_FACTOR,
         recover_cycles: int = RECOVER_CYCLES,
-        faults: FaultInjector | None = None,
     ) -> None:
         if strategy not in STRATEGIES:
-            raise ValueError(strategy)
+            raise ConfigError(f"unknown strategy {strategy!r}; choose from {', '.join(STRATEGIES)}")
         self.codec = codec
         self.strategy = strategy
         self.timeout_factor = timeout_factor
         self.recover_cycles = recover_cycles
-        self.faults = faults
         self.core = make_core(strategy, codec)
-        self.dt = codec.spec(dbc.WHEEL_SPEED).cycle_s
+        self.periods = Periods.from_db(codec.db)
+        self.dt = self.periods.loop_s
         self.needed = (dbc.WHEEL_SPEED, dbc.LONG_ACCEL) + (
             (dbc.PLANT_TRUTH,) if strategy == "oracle" else ()
         )
         self.sup = Supervisor(codec, self.needed, timeout_factor)
-        self.state = 0  # EcuStatus_State: 0 idle, 1 ready, 2 running
+        self.state = EcuStatusState.IDLE
         self.run_id: int | None = None
         self.lockstep = True
         self.runs_done = 0
@@ -98,27 +103,27 @@ class EcuSession:
         self.pending: _Pending | None = None
         self.cmd_counter = 0
         self.est_counter = 0
-        self.mode = EcuState.DRIVER_BRAKE  # or a FAILSAFE_* / RECOVERING state
+        self.mode = BrakeStatus.DRIVER_BRAKE  # or a FAILSAFE_* / RECOVERING state
         self.good_run = 0
         self.failsafe_events: list[dict[str, Any]] = []
         self.compute = LatencyStats()
         self.cycles = 0
         self.coasted = 0
         self.skipped = 0
-        self.t0_wall: float | None = None
+        self.clock = ManoeuvreClock(self.lockstep, self.dt)
+        self.t_last = 0.0  # manoeuvre time of the last cycle run
         self.truth: tuple[float, float] | None = None
-        self.kill_due = False
         self._deferred: list[tuple[_Pending, float]] | None = None
 
     def start(self, run_id: int, lockstep: bool) -> None:
+        self.lockstep = lockstep
         self._reset_run()
         self.run_id = run_id
-        self.lockstep = lockstep
-        self.state = 1
+        self.state = EcuStatusState.READY
 
     def end(self, how: str) -> dict[str, Any]:
         """Close the run; returns its report (supervision, timing, fail-safe, faults)."""
-        self.state = 0
+        self.state = EcuStatusState.IDLE
         self.runs_done += 1
         self.last_outcome = how
         return self.report()
@@ -137,24 +142,14 @@ class EcuSession:
             "timeout_factor": self.timeout_factor,
             "recover_cycles": self.recover_cycles,
             "failsafe_events": self.failsafe_events,
-            "faults": self.faults.summary() if self.faults else None,
         }
-
-    # ------------------------------------------------------------------ time
-    def _t(self, frame_ts: float) -> float:
-        """Manoeuvre time: plant cycles in lockstep, receive timestamps in real time."""
-        if self.lockstep:
-            return max(self.step, 0) * self.dt
-        if self.t0_wall is None:
-            self.t0_wall = frame_ts
-        return frame_ts - self.t0_wall
 
     # ------------------------------------------------------------------ frames
     def status_frame(self) -> can.Message:
         return self.codec.encode(
             dbc.ECU_STATUS,
             {
-                "EcuStatus_State": self.state,
+                "EcuStatus_State": int(self.state),
                 "EcuStatus_Strategy": STRATEGIES.index(self.strategy),
                 "EcuStatus_RunId": self.run_id if self.run_id is not None else 0,
             },
@@ -172,7 +167,7 @@ class EcuSession:
             name = spec.name if spec is not None else None
         if name == dbc.BENCH_CTRL and d is not None:
             return self._bench_ctrl(d.signals)
-        if self.state == 0 or name not in self.needed:
+        if self.state == EcuStatusState.IDLE or name not in self.needed:
             return []
         ts = frame.timestamp if frame.timestamp else now
         out: list[can.Message] = []
@@ -185,7 +180,7 @@ class EcuSession:
                 self.last_counter = counter
                 known = True
             else:
-                delta = (counter - self.last_counter) % 16
+                delta = counter_step(counter, self.last_counter)
                 if 0 < delta <= 8:
                     out += self._flush(ts)  # the rest of the previous cycle never came
                     self.step += delta
@@ -196,8 +191,8 @@ class EcuSession:
                     known = self.pending is not None and self.pending.counter == counter
         if self.step < 0:
             return out
-        verdict = self.sup.on_frame(frame, self._t(ts), d)
-        self.state = 2
+        verdict = self.sup.on_frame(frame, self.clock.at(self.step, ts), d)
+        self.state = EcuStatusState.RUNNING
         if not known or counter is None:
             return out
         p = self.pending
@@ -224,7 +219,7 @@ class EcuSession:
         wall-clock timer there would make the result depend on scheduling.
         """
         p = self.pending
-        if self.state != 2 or p is None or self.lockstep:
+        if self.state != EcuStatusState.RUNNING or p is None or self.lockstep:
             return []
         if now - p.t_first > 0.8 * self.dt:
             return self._flush(now)
@@ -232,15 +227,16 @@ class EcuSession:
 
     def _bench_ctrl(self, s: dict[str, Any]) -> list[can.Message]:
         st, rid = int(s["BenchCtrl_State"]), int(s["BenchCtrl_RunId"])
-        if st == 1 and (rid != self.run_id or self.state == 0):
-            if self.state == 2:
+        idle = self.state == EcuStatusState.IDLE
+        if st == BenchState.WAITING_FOR_ECU and (rid != self.run_id or idle):
+            if self.state == EcuStatusState.RUNNING:
                 self.end("superseded")
             self.start(rid, bool(s["BenchCtrl_Lockstep"]))
             return [self.status_frame()]
-        if st == 2 and rid == self.run_id and self.state == 1:
-            self.state = 2
-        elif st in (3, 4) and rid == self.run_id and self.state != 0:
-            self.end("finished" if st == 3 else "aborted by the plant")
+        if st == BenchState.RUNNING and rid == self.run_id and self.state == EcuStatusState.READY:
+            self.state = EcuStatusState.RUNNING
+        elif st in (BenchState.FINISHED, BenchState.ABORTED) and rid == self.run_id and not idle:
+            self.end("finished" if st == BenchState.FINISHED else "aborted by the plant")
             return [self.status_frame()]
         return []
 
@@ -281,7 +277,8 @@ class EcuSession:
 
     def _cycle(self, p: _Pending, ts: float) -> list[can.Message]:
         t_start = time.perf_counter()
-        t = self._t(ts) if not self.lockstep else p.step * self.dt
+        t = self.clock.at(self.step, ts) if not self.lockstep else p.step * self.dt
+        self.t_last = t
         # cycles between the last one run and this one got no frames at all: coast them
         gap = p.step - self.core.k
         if self.core.started and gap > 0:
@@ -289,7 +286,7 @@ class EcuSession:
             # time a late ECU catches up by jumping its clock instead: coasting every missed
             # cycle would cost more than it can afford and it would never catch up.
             coast = gap if self.lockstep else min(gap, MAX_RT_COAST)
-            allow = self.mode == EcuState.DRIVER_BRAKE
+            allow = self.mode == BrakeStatus.DRIVER_BRAKE
             for _ in range(coast):
                 self.core.cycle(CycleInput(None, None, *(self.truth or (None, None))), allow)
             self.core.k = p.step
@@ -309,7 +306,7 @@ class EcuSession:
             timed_out=any(s.timed_out for s in sups),
             invalid=any(s.state is not E2EState.VALID for s in sups),
         )
-        allow_abs = self.mode == EcuState.DRIVER_BRAKE
+        allow_abs = self.mode == BrakeStatus.DRIVER_BRAKE
         inp = CycleInput(
             v.get("omega") if have_y else None,
             v.get("a") if have_y else None,
@@ -320,83 +317,55 @@ class EcuSession:
         self.coasted += int(out.coasting)
         status = out.status if allow_abs else self.mode
         est_c = None
-        if p.step % EST_EVERY == 0:
+        if p.step % self.periods.estimate_every == 0:
             est_c = self.est_counter
             self.est_counter = (self.est_counter + 1) % 16
-        frames = [
-            (n, f)
-            for n, f in encode_outputs(self.codec, out, status, self.cmd_counter, p.counter, est_c)
-        ]
+        frames = encode_outputs(self.codec, out, status, self.cmd_counter, p.counter, est_c)
         self.cmd_counter = (self.cmd_counter + 1) % 16
-        send: list[can.Message] = []
-        for name, f in frames:
-            g = self.faults.apply(name, f, t) if self.faults else f
-            if g is not None:
-                send.append(g)
-        if self.faults:
-            send += self.faults.due(t)
-            kill = self.faults.kill_at_s
-            self.kill_due = kill is not None and t >= kill
         self.compute.add(time.perf_counter() - t_start)
-        return send
+        return frames
 
     def _update_mode(self, t: float, timed_out: bool, invalid: bool) -> None:
         if timed_out or invalid:
-            kind = EcuState.FAILSAFE_TIMEOUT if timed_out else EcuState.FAILSAFE_INVALID
-            if self.mode in (EcuState.DRIVER_BRAKE, EcuState.RECOVERING):
+            kind = BrakeStatus.FAILSAFE_TIMEOUT if timed_out else BrakeStatus.FAILSAFE_INVALID
+            if self.mode in (BrakeStatus.DRIVER_BRAKE, BrakeStatus.RECOVERING):
                 self.failsafe_events.append(
                     {"kind": kind.name.lower(), "t_start": round(t, 6), "t_end": None}
                 )
             self.mode = kind
             self.good_run = 0
             return
-        if self.mode == EcuState.DRIVER_BRAKE:
+        if self.mode == BrakeStatus.DRIVER_BRAKE:
             return
         self.good_run += 1
         if self.good_run >= self.recover_cycles:
-            self.mode = EcuState.DRIVER_BRAKE
+            self.mode = BrakeStatus.DRIVER_BRAKE
             if self.failsafe_events:
                 self.failsafe_events[-1]["t_end"] = round(t, 6)
         else:
-            self.mode = EcuState.RECOVERING
+            self.mode = BrakeStatus.RECOVERING
 
 
 def encode_outputs(
-    codec: Codec, out: Any, status: EcuState, counter: int, echo: int, est_counter: int | None
-) -> list[tuple[str, can.Message]]:
+    codec: Codec, out: Any, status: int, counter: int, echo: int, est_counter: int | None
+) -> list[can.Message]:
     """The frames one ECU cycle sends: the estimate (when due) first, then the command."""
-    frames: list[tuple[str, can.Message]] = []
+    frames: list[can.Message] = []
     if est_counter is not None:
-        frames.append(
-            (
-                dbc.ECU_ESTIMATE,
-                codec.encode(
-                    dbc.ECU_ESTIMATE,
-                    {
-                        "EcuEstimate_VxHat": max(out.v_x_hat, 0.0),
-                        "EcuEstimate_ThetaHat": out.theta_hat,
-                        "EcuEstimate_Sigma0Hat": out.sigma0_hat,
-                        "EcuEstimate_Slip": out.slip,
-                        "EcuEstimate_LambdaD": out.lambda_d,
-                        "EcuEstimate_Coasting": int(out.coasting),
-                    },
-                    counter=est_counter,
-                ),
-            )
-        )
-    frames.append(
-        (
-            dbc.BRAKE_CMD,
-            codec.encode(
-                dbc.BRAKE_CMD,
-                {
-                    "BrakeCmd_EchoCounter": echo,
-                    "BrakeCmd_Torque": out.torque_Nm if math.isfinite(out.torque_Nm) else 0.0,
-                    "BrakeCmd_AbsActive": int(out.abs_active),
-                    "BrakeCmd_Status": int(status),
-                },
-                counter=counter,
-            ),
-        )
-    )
+        est = {
+            "EcuEstimate_VxHat": max(out.v_x_hat, 0.0),
+            "EcuEstimate_ThetaHat": out.theta_hat,
+            "EcuEstimate_Sigma0Hat": out.sigma0_hat,
+            "EcuEstimate_Slip": out.slip,
+            "EcuEstimate_LambdaD": out.lambda_d,
+            "EcuEstimate_Coasting": int(out.coasting),
+        }
+        frames.append(codec.encode(dbc.ECU_ESTIMATE, est, counter=est_counter))
+    cmd = {
+        "BrakeCmd_EchoCounter": echo,
+        "BrakeCmd_Torque": out.torque_Nm if math.isfinite(out.torque_Nm) else 0.0,
+        "BrakeCmd_AbsActive": int(out.abs_active),
+        "BrakeCmd_Status": int(status),
+    }
+    frames.append(codec.encode(dbc.BRAKE_CMD, cmd, counter=counter))
     return frames

@@ -1,0 +1,276 @@
+"""The plant between the bus and the physics: handshake, sensor frames, command checks, RTT.
+
+Frames in, frames out, time injected, like the ECU's session: ``PlantNode`` feeds it from a
+live bus and paces it; an in-process loop can drive it directly. One cycle is
+:meth:`PlantSession.sensor_frames` (what goes out for cycle k), then the answers through
+:meth:`on_frame`, then :meth:`close_cycle` (lateness, supervision, fallback, truth row, physics).
+
+Fallback: while no valid command has come yet, or ``ABS_BrakeCmd`` has timed out, the plant
+applies the driver's demand, as a brake system whose ABS unit fell silent does.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import can
+
+from abs_bench import dbc
+from abs_bench.codec import Codec, Decoded
+from abs_bench.errors import FrameDecodeError
+from abs_bench.protocol import BenchState, EcuStatusState, Periods, cycle_of_echo, strategy_of
+from abs_bench.rundir import EST_COLUMNS
+from abs_bench.scenario import Scenario
+from abs_bench.supervision import DEFAULT_TIMEOUT_FACTOR, Outcome, Supervisor
+from abs_bench.timing import LatencyStats
+
+from .core import PlantCore
+
+_EST_SIGNALS = (
+    ("vx_hat_mps", "EcuEstimate_VxHat"),
+    ("theta_hat", "EcuEstimate_ThetaHat"),
+    ("sigma0_hat_per_m", "EcuEstimate_Sigma0Hat"),
+    ("slip_hat", "EcuEstimate_Slip"),
+    ("lambda_d", "EcuEstimate_LambdaD"),
+    ("est_coasting", "EcuEstimate_Coasting"),
+)
+
+
+@dataclass
+class Command:
+    """The newest usable ``ABS_BrakeCmd`` and the plant cycle it arrived in."""
+
+    torque: float = 0.0
+    abs_active: int = 0
+    status: int = 0
+    echo: int = -1
+    k_received: int = -1
+
+
+@dataclass
+class PlantTiming:
+    """Round trips, lateness and fallback as the plant saw them."""
+
+    rtt: LatencyStats = field(default_factory=LatencyStats)
+    late: int = 0
+    missing: int = 0
+    fallback_cycles: int = 0
+    fallback_events: list[dict[str, float | None]] = field(default_factory=list)
+
+    def report(self) -> dict[str, Any]:
+        return {
+            "rtt_us": self.rtt.summary(),
+            "deadline_misses": self.late + self.missing,
+            "late": self.late,
+            "missing": self.missing,
+            "fallback_cycles": self.fallback_cycles,
+            "fallback_events": self.fallback_events,
+        }
+
+
+class PlantSession:
+    """One manoeuvre of ``scenario`` as the plant speaks it on the bus."""
+
+    def __init__(
+        self,
+        codec: Codec,
+        scenario: Scenario,
+        *,
+        run_id: int,
+        lockstep: bool,
+        timeout_factor: float = DEFAULT_TIMEOUT_FACTOR,
+        clock: Callable[[], float] = time.perf_counter,
+    ) -> None:
+        self.codec = codec
+        self.scn = scenario
+        self.run_id = run_id
+        self.lockstep = lockstep
+        self.clock = clock
+        self.periods = Periods.from_db(codec.db)
+        self.dt = self.periods.loop_s  # the loop period is the DBC's
+        self.core = PlantCore(scenario, dt_s=self.dt)
+        self.sup = Supervisor(codec, [dbc.BRAKE_CMD], timeout_factor)
+        self.timeout_factor = timeout_factor
+        self.cmd = Command()
+        self.timing = PlantTiming()
+        self.ecu_ready = False
+        self.ecu_strategy: str | None = None
+        self.est: dict[str, float] = {}
+        self.est_fresh = False
+        self.send_time: dict[int, float] = {}
+        self.decode_errors = 0
+        self.running = False
+        self.t0_epoch: float | None = None
+
+    # ------------------------------------------------------------------ time
+    def t_of(self, epoch: float | None) -> float:
+        """Manoeuvre time of an event: simulated in lockstep, wall clock in real time."""
+        if self.lockstep or self.t0_epoch is None or not epoch:
+            return self.core.t_s
+        return epoch - self.t0_epoch
+
+    # ------------------------------------------------------------------ frames out
+    def bench_ctrl(self, state: BenchState, step: int = 0) -> can.Message:
+        return self.codec.encode(
+            dbc.BENCH_CTRL,
+            {
+                "BenchCtrl_State": int(state),
+                "BenchCtrl_Lockstep": int(self.lockstep),
+                "BenchCtrl_RunId": self.run_id,
+                "BenchCtrl_Step": step % 65536,
+            },
+        )
+
+    def start(self, t0_epoch: float) -> list[can.Message]:
+        """Begin the manoeuvre: command supervision armed, ``Running`` announced."""
+        frame = self.bench_ctrl(BenchState.RUNNING)
+        self.running = True
+        self.t0_epoch = t0_epoch
+        self.sup.arm(0.0)
+        return [frame]
+
+    def sensor_frames(self) -> list[can.Message]:
+        """The frames of the coming cycle; the cycle's round trip starts now.
+
+        Wheel speed goes last: the ECU can answer a cycle only once all its frames are in.
+        """
+        core = self.core
+        k = core.k
+        c = k % 16
+        meas = core.sense()
+        self.send_time[k] = self.clock()
+        self.send_time.pop(k - 64, None)
+        enc = self.codec.encode
+        frames = [enc(dbc.LONG_ACCEL, {"LongAccel_Ax": meas.a_mps2}, counter=c)]
+        if self.ecu_strategy == "oracle":
+            truth = {"PlantTruth_Vx": core.state.v_x, "PlantTruth_Theta": core.road.theta}
+            frames.append(enc(dbc.PLANT_TRUTH, truth, counter=c))
+        frames.append(enc(dbc.WHEEL_SPEED, {"WheelSpeed_Omega": meas.omega_radps}, counter=c))
+        return frames
+
+    def keepalive(self) -> list[can.Message]:
+        """``Running`` repeated at the DBC's BenchCtrl cycle, so a late-joining tool sees it."""
+        k = self.core.k
+        if k and k % self.periods.bench_ctrl_every == 0:
+            return [self.bench_ctrl(BenchState.RUNNING, k)]
+        return []
+
+    def finish(self) -> list[can.Message]:
+        self.running = False
+        end = self.bench_ctrl(BenchState.FINISHED, self.core.k)
+        return [end, end]
+
+    def abort(self) -> list[can.Message]:
+        self.running = False
+        return [self.bench_ctrl(BenchState.ABORTED, self.core.k)]
+
+    # ------------------------------------------------------------------ frames in
+    def on_frame(self, msg: can.Message) -> None:
+        """Take one received frame (another node's; error frames are the node's business)."""
+        try:
+            d = self.codec.decode(msg)
+        except FrameDecodeError:
+            self.decode_errors += 1
+            return
+        name = d.spec.name
+        if name == dbc.BRAKE_CMD:
+            if self.running:
+                self._command(msg, d)
+        elif name == dbc.ECU_ESTIMATE:
+            s = d.signals
+            self.est = {col: float(s[sig]) for col, sig in _EST_SIGNALS}
+            self.est_fresh = True
+        elif name == dbc.ECU_STATUS:
+            s = d.signals
+            if int(s["EcuStatus_RunId"]) == self.run_id and int(s["EcuStatus_State"]) >= int(
+                EcuStatusState.READY
+            ):
+                self.ecu_ready = True
+                self.ecu_strategy = strategy_of(int(s["EcuStatus_Strategy"]))
+
+    def _command(self, msg: can.Message, d: Decoded) -> None:
+        verdict = self.sup.on_frame(msg, self.t_of(msg.timestamp), d)
+        if verdict is None or verdict.outcome not in (Outcome.OK, Outcome.LOST):
+            return
+        s = d.signals
+        echo = int(s["BrakeCmd_EchoCounter"])
+        # a frame that passed its checks has a round trip even while the E2E state recovers
+        t_sent = self.send_time.pop(cycle_of_echo(self.core.k, echo), None)
+        if t_sent is not None:
+            self.timing.rtt.add(self.clock() - t_sent)
+        if not verdict.usable:
+            return  # E2E state not VALID yet: do not act on it
+        self.cmd = Command(
+            float(s["BrakeCmd_Torque"]),
+            int(s["BrakeCmd_AbsActive"]),
+            int(s["BrakeCmd_Status"]),
+            echo,
+            self.core.k,
+        )
+
+    # ------------------------------------------------------------------ the cycle
+    def answered(self) -> bool:
+        """Has the command answering the current cycle arrived?"""
+        return self.cmd.echo == self.core.k % 16 and self.cmd.k_received >= self.core.k
+
+    @property
+    def cmd_timed_out(self) -> bool:
+        return self.sup[dbc.BRAKE_CMD].timed_out
+
+    def close_cycle(self, t_now: float) -> tuple[Any, ...]:
+        """End the current cycle at manoeuvre time ``t_now``; its truth row.
+
+        Counts a late or missing answer, runs the command timeout, picks the torque (the
+        ECU's, capped by the driver's demand, or the driver's on fallback) and advances the
+        physics by one cycle.
+        """
+        core = self.core
+        tm = self.timing
+        if not self.answered():
+            if self.cmd.k_received == core.k:
+                tm.late += 1  # an older cycle's answer came instead
+            else:
+                tm.missing += 1
+        self.sup.poll(t_now)
+        driver = core.driver_demand_next()
+        if self.cmd_timed_out or self.cmd.k_received < 0:
+            request, source = driver, "driver_fallback"
+            tm.fallback_cycles += 1
+            if not tm.fallback_events or tm.fallback_events[-1]["t_end"] is not None:
+                tm.fallback_events.append({"t_start": round(core.t_s, 6), "t_end": None})
+        else:
+            request, source = min(driver, self.cmd.torque), "ecu"
+            ev = tm.fallback_events
+            if ev and ev[-1]["t_end"] is None:
+                ev[-1]["t_end"] = round(core.t_s, 6)
+        row = self.row(driver, source)
+        core.advance(request)
+        return row
+
+    def row(self, driver: float, source: str) -> tuple[Any, ...]:
+        """Truth and what was heard from the ECU, in ``rundir.COLUMNS`` order."""
+        row = (
+            *self.core.truth_row(self.cmd.torque, driver, source),
+            int(self.est_fresh),
+            *(self.est.get(c, math.nan) for c in EST_COLUMNS[1:7]),
+            self.cmd.abs_active,
+            self.cmd.status,
+        )
+        self.est_fresh = False
+        return row
+
+    def final_row(self) -> tuple[Any, ...]:
+        """The final state (v_x below the stop speed) that closes the record."""
+        return self.row(self.core.driver_demand_next(), "end")
+
+    def report(self) -> dict[str, Any]:
+        """The plant's timing and supervision section of the summary."""
+        return {
+            **self.timing.report(),
+            "supervision": self.sup.summary(),
+            "timeout_factor": self.timeout_factor,
+        }
