@@ -1,0 +1,144 @@
+"""The architecture as a test: imports only point down, and no module imports itself back.
+
+Layers, bottom up:
+1. the shared library: ``abs_bench`` without its orchestration modules;
+2. the nodes: ``plant_emulator`` and ``ecu_app``, which import the library and never each other;
+3. orchestration that composes both: the CLI, in-process loops, campaigns.
+
+Every import counts, also one inside a function: a deferred import that would close a cycle
+is a cycle all the same. ``__main__`` modules are entry points and exempt.
+"""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+PACKAGES = ("abs_bench", "plant_emulator", "ecu_app")
+ORCHESTRATION = ("abs_bench.cli", "abs_bench.campaign", "abs_bench.loop")
+
+
+def _modules() -> dict[str, Path]:
+    mods: dict[str, Path] = {}
+    for pkg in PACKAGES:
+        for path in (ROOT / pkg).rglob("*.py"):
+            parts = list(path.relative_to(ROOT).with_suffix("").parts)
+            if parts[-1] == "__init__":
+                parts = parts[:-1]
+            mods[".".join(parts)] = path
+    return mods
+
+
+MODULES = _modules()
+
+
+def _resolve(name: str) -> str | None:
+    """The project module an import names (the longest known prefix), or None if external."""
+    parts = name.split(".")
+    while parts:
+        cand = ".".join(parts)
+        if cand in MODULES:
+            return cand
+        parts.pop()
+    return None
+
+
+def _imports(mod: str) -> set[str]:
+    path = MODULES[mod]
+    tree = ast.parse(path.read_text(encoding="utf-8"))
+    package = mod if path.name == "__init__.py" else mod.rpartition(".")[0]
+    out: set[str] = set()
+    for node in ast.walk(tree):
+        names: list[str] = []
+        if isinstance(node, ast.Import):
+            names = [a.name for a in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = package.split(".")
+                base = base[: len(base) - (node.level - 1)]
+                prefix = ".".join(base + ([node.module] if node.module else []))
+            else:
+                prefix = node.module or ""
+            # `from pkg import mod` imports the submodule; `from mod import name` the module
+            names = [f"{prefix}.{a.name}" for a in node.names] + [prefix]
+            names = [n for n in names if n in MODULES] or [prefix]
+        for n in names:
+            target = _resolve(n)
+            if target is not None and target != mod:
+                out.add(target)
+    return out
+
+
+GRAPH = {m: _imports(m) for m in MODULES if not m.endswith("__main__")}
+
+
+def _layer(mod: str) -> str:
+    if any(mod == o or mod.startswith(o + ".") for o in ORCHESTRATION):
+        return "orchestration"
+    return mod.split(".")[0]
+
+
+def test_the_walk_sees_the_known_edges() -> None:
+    """Guards the walker itself: a walk that found nothing would pass every rule."""
+    assert "abs_bench.codec" in GRAPH["abs_bench.supervision"]
+    assert "ecu_app.session" in GRAPH["ecu_app.node"]
+    assert "abs_bench.port" in GRAPH["plant_emulator.node"]
+    assert len(GRAPH) >= 25
+
+
+@pytest.mark.parametrize("mod", sorted(GRAPH))
+def test_imports_point_down(mod: str) -> None:
+    allowed = {
+        "abs_bench": {"abs_bench"},
+        "plant_emulator": {"abs_bench", "plant_emulator"},
+        "ecu_app": {"abs_bench", "ecu_app"},
+        "orchestration": {"abs_bench", "plant_emulator", "ecu_app", "orchestration"},
+    }[_layer(mod)]
+    bad = sorted(t for t in GRAPH[mod] if _layer(t) not in allowed)
+    assert not bad, f"{mod} ({_layer(mod)}) imports upward or sideways: {bad}"
+
+
+def test_no_import_cycles() -> None:
+    """Tarjan's strongly connected components over the module graph: each must be one module."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on: set[str] = set()
+    cycles: list[list[str]] = []
+
+    def visit(v: str) -> None:
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on.add(v)
+        for w in GRAPH.get(v, ()):
+            if w not in GRAPH:
+                continue
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            comp = []
+            while True:
+                w = stack.pop()
+                on.discard(w)
+                comp.append(w)
+                if w == v:
+                    break
+            if len(comp) > 1:
+                cycles.append(sorted(comp))
+
+    for v in sorted(GRAPH):
+        if v not in index:
+            visit(v)
+    assert not cycles, f"import cycles: {cycles}"
+
+
+def test_the_shipped_dbc_is_the_one_users_open() -> None:
+    """One source of truth: the package's copy (for installs) equals ``dbc/abs_bench.dbc``."""
+    shipped = ROOT / "abs_bench" / "data" / "abs_bench.dbc"
+    assert shipped.read_bytes() == (ROOT / "dbc" / "abs_bench.dbc").read_bytes()
