@@ -117,12 +117,19 @@ def _mark_events(axes: Sequence[Axes], run: RunData) -> None:
     for i, ax in enumerate(axes):
         for j, (t_j, theta) in enumerate(run.jumps):
             ax.axvline(
-                t_j, color="k", ls=":", lw=1.5,
+                t_j,
+                color="k",
+                ls=":",
+                lw=1.5,
                 label=f"mu-jump: theta -> {theta:g} at {t_j:g} s" if i == 0 and j == 0 else None,
             )
         for j, (a, b) in enumerate(fallback):
             ax.axvspan(
-                a, b, color="red", alpha=0.25, lw=0,
+                a,
+                b,
+                color="red",
+                alpha=0.25,
+                lw=0,
                 label="command timeout: driver fallback" if i == 0 and j == 0 else None,
             )
 
@@ -152,8 +159,9 @@ def _left(run: RunData, fig: Figure) -> None:
     ax.plot(t, run["torque_driver_Nm"], color="0.55", lw=1.2, label="driver demand")
     ax.plot(t, run["torque_applied_Nm"], color="C0", lw=2.0, label="applied (after actuator)")
     ax.plot(t, run["torque_cmd_Nm"], color="C1", lw=0.8, label="commanded (ABS_BrakeCmd)")
-    ax.axhline(ap.M_b_max_Nm, color="k", ls="--", lw=1.0,
-               label=f"actuator max {ap.M_b_max_Nm:g} N m")
+    ax.axhline(
+        ap.M_b_max_Nm, color="k", ls="--", lw=1.0, label=f"actuator max {ap.M_b_max_Nm:g} N m"
+    )
     ax.set_ylabel("brake torque M_b [N m]")
     ax.set_ylim(0.0, ap.M_b_max_Nm * 1.12)
 
@@ -170,8 +178,13 @@ def _left(run: RunData, fig: Figure) -> None:
     ax.set_ylim(-0.02, max(0.5, min(1.05, top * 1.15)))
 
     ax = axes[2]
-    ax.plot(t, vp.r_m * run["omega_radps"], color="0.55", lw=1.0,
-            label=f"r*omega (true wheel, r = {vp.r_m:g} m)")
+    ax.plot(
+        t,
+        vp.r_m * run["omega_radps"],
+        color="0.55",
+        lw=1.0,
+        label=f"r*omega (true wheel, r = {vp.r_m:g} m)",
+    )
     ax.plot(t, run["v_x_mps"], color="C0", lw=1.4, label="v_x (true)")
     tv, vx_hat = _held(run, "vx_hat_mps")
     ax.step(tv, vx_hat, where="post", color="C1", lw=1.0, label="v_x estimate (ECU)")
@@ -192,8 +205,9 @@ def _right(run: RunData, fig: Figure) -> None:
     axes = fig.subplots(3, 1, sharex=True)
     t = run.t
     ax = axes[0]
-    ax.plot(t, run["a_meas_mps2"], color="0.6", lw=0.5, alpha=0.8,
-            label="v_x' measured (ABS_LongAccel)")
+    ax.plot(
+        t, run["a_meas_mps2"], color="0.6", lw=0.5, alpha=0.8, label="v_x' measured (ABS_LongAccel)"
+    )
     ax.plot(t, run["a_x_mps2"], color="C0", lw=1.4, label="v_x' (true)")
     ax.plot([], [], " ", label="v_x' estimate: not sent on the bus")
     ax.set_ylabel("acceleration v_x' [m/s^2]")
@@ -262,8 +276,9 @@ def write_overlay(runs: dict[str, Path], out: Path) -> Path:
         colour, dash = _STRATEGY_STYLE.get(strategy, (f"C{i + 4}", "-"))
         dist = run.summary.get("stopping_distance_m")
         d = "no stop" if dist is None else f"{dist:.2f} m"
-        ax_v.plot(run.t, run["v_x_mps"], color=colour, ls=dash, lw=2.0,
-                  label=f"{strategy}: stops in {d}")
+        ax_v.plot(
+            run.t, run["v_x_mps"], color=colour, ls=dash, lw=2.0, label=f"{strategy}: stops in {d}"
+        )
         ax_s.plot(run.t, run["distance_m"], color=colour, ls=dash, lw=2.0, label=strategy)
         if dist is not None and math.isfinite(dist):
             ax_s.axhline(dist, color=colour, ls=":", lw=0.8)
@@ -271,8 +286,13 @@ def write_overlay(runs: dict[str, Path], out: Path) -> Path:
             t_end = max(t_end, float(run.t[-1]))
     for ax in (ax_v, ax_s):
         for j, (t_j, theta) in enumerate(jumps):
-            ax.axvline(t_j, color="k", ls=":", lw=1.5,
-                       label=f"mu-jump: theta -> {theta:g}" if ax is ax_v and j == 0 else None)
+            ax.axvline(
+                t_j,
+                color="k",
+                ls=":",
+                lw=1.5,
+                label=f"mu-jump: theta -> {theta:g}" if ax is ax_v and j == 0 else None,
+            )
         ax.set_xlim(0.0, t_end or 1.0)
         ax.grid(True, alpha=0.3)
     # speed falls and distance rises to the right: these corners stay free of curves

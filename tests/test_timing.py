@@ -40,8 +40,14 @@ def test_latency_stats_summary() -> None:
 
 def test_latency_stats_empty_and_clear() -> None:
     stats = LatencyStats()
-    assert stats.summary() == {"count": 0, "p50_us": None, "p99_us": None, "p999_us": None,
-                               "max_us": None, "mean_us": None}
+    assert stats.summary() == {
+        "count": 0,
+        "p50_us": None,
+        "p99_us": None,
+        "p999_us": None,
+        "max_us": None,
+        "mean_us": None,
+    }
     stats.extend([1e-4, 2e-4])
     assert stats.summary()["max_us"] == pytest.approx(200.0)
     stats.clear()
@@ -59,8 +65,14 @@ def synthetic_stream(seconds: float, strategy: str = "ukf") -> list[can.Message]
             if limited and limited != strategy:
                 continue
             if k % round(dbc.cycle_time_s(m) * 1000.0) == 0:
-                frames.append(can.Message(arbitration_id=m.frame_id, is_extended_id=False,
-                                          data=bytes(m.length), timestamp=t))
+                frames.append(
+                    can.Message(
+                        arbitration_id=m.frame_id,
+                        is_extended_id=False,
+                        data=bytes(m.length),
+                        timestamp=t,
+                    )
+                )
     return frames
 
 
@@ -95,10 +107,14 @@ def test_spec_figure_three_8_byte_frames_per_ms_is_81_percent() -> None:
 def test_bus_load_meter_edges() -> None:
     meter = BusLoadMeter()
     assert meter.summary()["load_pct"] is None
-    meter.add(can.Message(arbitration_id=0x123, is_extended_id=False, is_remote_frame=True, dlc=8,
-                          timestamp=1.0))
-    meter.add(can.Message(arbitration_id=0x1ABCDEF, is_extended_id=True, data=bytes(8),
-                          timestamp=1.001))
+    meter.add(
+        can.Message(
+            arbitration_id=0x123, is_extended_id=False, is_remote_frame=True, dlc=8, timestamp=1.0
+        )
+    )
+    meter.add(
+        can.Message(arbitration_id=0x1ABCDEF, is_extended_id=True, data=bytes(8), timestamp=1.001)
+    )
     s = meter.summary()
     assert s["bits"] == dbc.frame_bits_worst(0) + dbc.frame_bits_worst(8, extended=True)
     assert s["load_pct"] == pytest.approx(100.0 * 55 / (0.001 * 500_000))
