@@ -17,8 +17,11 @@ class FrameDecodeError(AbsBenchError):
     """A frame could not be decoded against the DBC (unknown ID, wrong length, garbage)."""
 
 
-class E2EError(FrameDecodeError):
-    """A frame failed its end-to-end check (CRC or alive counter)."""
+class DataError(AbsBenchError):
+    """Run-time data the application cannot use: a missing frame, a non-finite value.
+
+    Not a user mistake (that is ConfigError): a node meets it on the bus and must survive it.
+    """
 
 
 class BusError(AbsBenchError):
