@@ -1,31 +1,243 @@
 """Encode and decode bench frames through the DBC, with AUTOSAR E2E profile 2 protection.
 
-cantools does the signal packing and the CRC (``cantools.autosar``); this module only adds what
-cantools leaves to the user: which signal is the counter, and the per-counter data ID.
+cantools parses the DBC and is the reference for packing and for the CRC (``cantools.autosar``);
+this module adds what cantools leaves to the user: which signal is the counter, and the
+per-counter data ID.
+
+Why a hand-written fast path beside cantools: the 1 kHz loop encodes and decodes several frames
+per millisecond, and cantools' per-call overhead (generic dict handling, bitstruct, crccheck) costs
+several µs per frame, ~9 µs per CRC on the development machine. The messages sent at the DBC's
+loop period therefore get a :class:`FastLayout`: the same clipping, rounding, shifting and scaling,
+laid out once from cantools' own ``Message``/``Signal`` objects (nothing typed in), plus a CRC8
+from a 256-entry table derived from cantools. ``tests/test_fastcodec.py`` proves both equal to
+cantools bit for bit (Hypothesis), and every input the fast path does not model goes to cantools.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from typing import Any, cast
+from typing import Any, Literal, NamedTuple, cast
 
 import can
 from cantools.autosar import compute_profile2_crc
 from cantools.database.can import Database, Message
+from cantools.database.conversion import BaseConversion, IdentityConversion, LinearConversion
 
 from . import dbc
 from .errors import DbcError, FrameDecodeError
 
+CrcFunction = Callable[[bytes | bytearray, int], int]
+
+# ---------------------------------------------------------------------------------------------
+# Profile 2 CRC8 from a table derived from cantools
+
+
+def library_profile2_crc(data: bytes | bytearray, data_id: int) -> int:
+    """cantools' profile 2 CRC8 (crccheck's ``Crc8Autosar``): the reference, ~3-9 µs a call."""
+    crc = compute_profile2_crc(bytes(data), data_id)
+    if crc is None:
+        raise ValueError(f"profile 2 needs at least 2 payload bytes (got {len(data)})")
+    return int(crc)
+
+
+def _derive_crc8_table() -> tuple[int, ...]:
+    """The CRC's byte table, read off cantools' CRC rather than typed in from the polynomial.
+
+    Any 8-bit CRC (whatever polynomial, init and final XOR) runs ``reg = T[reg ^ byte]`` over
+    the bytes from ``reg = init`` and returns ``reg ^ xorout``, where ``T`` is GF(2)-linear
+    (``T[a ^ b] = T[a] ^ T[b]``). cantools' profile 2 CRC over the payload ``00 00`` and data ID
+    ``d`` runs over the two bytes ``00 d``: ``T[T[init] ^ d] ^ xorout``. XOR-ing the result for
+    ``d`` with the one for 0 cancels init and xorout and leaves ``T[d]``: the table is exactly
+    the library's, for whatever CRC the library implements.
+    """
+    zero = library_profile2_crc(b"\x00\x00", 0)
+    return tuple(library_profile2_crc(b"\x00\x00", d) ^ zero for d in range(256))
+
+
+_CRC8_TABLE = _derive_crc8_table()
+
+# By the same linearity, CRC(m) = fold(m, from reg 0) ^ CRC(n zero bytes) for an n-byte input:
+# init and xorout only add a constant per input length, read off cantools here (CAN FD: <= 64).
+_CRC8_ZERO = {n: library_profile2_crc(bytes(n), 0) for n in range(2, 65)}
+
+
+def profile2_crc(data: bytes | bytearray, data_id: int) -> int:
+    """Profile 2 CRC8 of ``data[1:]`` followed by ``data_id`` (0..255), by table lookup.
+
+    Equal to :func:`cantools.autosar.compute_profile2_crc` (see :func:`_derive_crc8_table`;
+    ``tests/test_fastcodec.py`` checks it for random payloads and every data ID).
+    """
+    n = len(data)
+    zero = _CRC8_ZERO.get(n)
+    if zero is None:
+        zero = library_profile2_crc(bytes(n), 0)  # raises for fewer than 2 bytes
+    t = _CRC8_TABLE
+    r = 0
+    for b in data[1:]:
+        r = t[r ^ b]
+    return t[r ^ data_id] ^ zero
+
+
+# Cheap self-check at import, so that a cantools whose CRC is not a plain 8-bit CRC fails loudly
+# here instead of putting wrong CRCs on the bus.
+for _probe in (b"\x00\x12\x34\x56", b"\xff\x01\x80\xfe\x7f\x00\xaa\x55"):
+    for _d in (0, 19, 255):
+        if profile2_crc(_probe, _d) != library_profile2_crc(_probe, _d):
+            raise ImportError("the CRC8 table does not reproduce cantools' profile 2 CRC")
+
+
+# ---------------------------------------------------------------------------------------------
+# Fast signal packing
+
+
+# How a signal's physical value becomes its raw value, the way cantools' conversion does it.
+_IDENTITY, _LINEAR, _METHOD = 0, 1, 2
+
+
+class _Field(NamedTuple):
+    """One signal of a :class:`FastLayout`, every number read from the cantools ``Signal``."""
+
+    name: str
+    minimum: float
+    maximum: float
+    kind: int  # _IDENTITY: round(v); _LINEAR: round((v - offset) / scale); _METHOD: to_raw(v)
+    scale: float
+    offset: float
+    to_raw: Callable[[float], int | float]  # cantools' own conversion, for _METHOD
+    raw_min: int
+    raw_max: int
+    shift: int  # LSB position in the payload read as one integer (byte order of the layout)
+    mask: int
+    sign_bit: int  # 0 for unsigned signals
+    span: int  # 1 << length, subtracted from a negative two's-complement raw value
+
+
+@dataclass(frozen=True, slots=True)
+class FastLayout:
+    """Hand-written packing of one message, laid out once from its cantools ``Message``.
+
+    Only for what it models exactly: one plain (not multiplexed, not container) message, every
+    signal an integer with a DBC ``[min, max]``, all of one byte order. :meth:`encode` returns
+    None for any input it does not model (choice strings, NaN, non-numbers, a missing signal,
+    a raw value outside its bit field), and the caller then asks cantools.
+    """
+
+    byteorder: Literal["little", "big"]  # for int.from_bytes / int.to_bytes
+    length: int
+    fields: tuple[_Field, ...]
+
+    @staticmethod
+    def of(msg: Message) -> FastLayout | None:
+        """The layout of ``msg``, or None when it uses anything the fast path does not model."""
+        if msg.is_container or msg.is_multiplexed() or not msg.signals:
+            return None
+        orders = {s.byte_order for s in msg.signals}
+        if len(orders) != 1:
+            return None
+        big = orders == {"big_endian"}
+        fields = []
+        for s in msg.signals:
+            if s.is_float or s.minimum is None or s.maximum is None:
+                return None
+            conv = s.conversion
+            # the conversion cantools applies with decode_choices=False: value tables stripped
+            plain = BaseConversion.factory(conv.scale, conv.offset, None, conv.is_float)
+            if type(plain) is IdentityConversion:
+                kind = _IDENTITY
+            elif type(plain) is LinearConversion:
+                kind = _LINEAR
+            else:
+                kind = _METHOD
+            if big:
+                # cantools' start bit of a big-endian signal is its MSB in sawtooth numbering
+                msb = 8 * (s.start // 8) + (7 - s.start % 8)
+                shift = 8 * msg.length - msb - s.length
+            else:
+                shift = s.start
+            if s.is_signed:
+                raw_min, raw_max = -(1 << (s.length - 1)), (1 << (s.length - 1)) - 1
+                sign_bit = 1 << (s.length - 1)
+            else:
+                raw_min, raw_max, sign_bit = 0, (1 << s.length) - 1, 0
+            fields.append(
+                _Field(
+                    s.name,
+                    s.minimum,
+                    s.maximum,
+                    kind,
+                    plain.scale,
+                    plain.offset,
+                    conv.numeric_scaled_to_raw,
+                    raw_min,
+                    raw_max,
+                    shift,
+                    (1 << s.length) - 1,
+                    sign_bit,
+                    1 << s.length,
+                )
+            )
+        return FastLayout("big" if big else "little", int(msg.length), tuple(fields))
+
+    def encode(self, values: Mapping[str, Any]) -> bytearray | None:
+        """Payload of physical ``values``, clipped to the DBC range; None: ask cantools.
+
+        Same clipping expression as :meth:`Codec.encode`'s reference path, same rounding as
+        cantools' conversion; ``values`` is not modified.
+        """
+        word = 0
+        try:
+            for f in self.fields:
+                v = values[f.name]
+                if not isinstance(v, (int, float)):
+                    return None
+                v = min(max(v, f.minimum), f.maximum)
+                kind = f.kind
+                raw: int | float
+                if kind == _LINEAR:
+                    raw = round((v - f.offset) / f.scale)
+                elif kind == _IDENTITY:
+                    raw = round(v)
+                else:
+                    raw = f.to_raw(v)
+                if not isinstance(raw, int) or raw < f.raw_min or raw > f.raw_max:
+                    return None
+                word |= (raw & f.mask) << f.shift
+        except (KeyError, ValueError, OverflowError, TypeError, ZeroDivisionError):
+            return None  # missing signal, NaN, ...: cantools raises the error the caller sees
+        return bytearray(word.to_bytes(self.length, self.byteorder))
+
+    def decode(self, data: bytes) -> dict[str, Any]:
+        """Physical values of a payload of exactly ``length`` bytes, as cantools decodes them."""
+        word = int.from_bytes(data, self.byteorder)
+        out: dict[str, Any] = {}
+        for f in self.fields:
+            raw = (word >> f.shift) & f.mask
+            if raw & f.sign_bit:
+                raw -= f.span
+            out[f.name] = raw if f.kind == _IDENTITY else raw * f.scale + f.offset
+        return out
+
+
+# ---------------------------------------------------------------------------------------------
+# The codec
+
 
 @dataclass(frozen=True)
 class MessageSpec:
-    """What the bench needs to know about one DBC message, resolved once at start-up."""
+    """What the bench needs to know about one DBC message, resolved once at start-up.
+
+    ``layout`` is set for the messages the fast path packs (see the module docstring);
+    ``crc_function`` is the table CRC, or cantools' for the reference codec.
+    """
 
     msg: Message
     counter_signal: str | None
     crc_signal: str | None
     data_id_base: int | None
     cycle_s: float
+    layout: FastLayout | None = None
+    crc_function: CrcFunction = profile2_crc
 
     @property
     def name(self) -> str:
@@ -42,13 +254,23 @@ class MessageSpec:
     def crc_of(self, data: bytes | bytearray) -> int:
         """Profile 2 CRC8 of a payload, data ID chosen by its alive counter."""
         assert self.data_id_base is not None
-        data_id = (self.data_id_base + (data[1] & 0x0F)) % 256
-        crc = compute_profile2_crc(bytes(data), data_id)
-        assert crc is not None
-        return int(crc)
+        return self.crc_function(data, (self.data_id_base + (data[1] & 0x0F)) % 256)
+
+    def seal(self, data: bytearray) -> bytearray:
+        """Write the CRC into byte 0 of a protected payload (in place, returned); else as is."""
+        if self.data_id_base is not None:
+            data[0] = self.crc_of(data)
+        return data
+
+    @staticmethod
+    def corrupt_crc(data: bytes | bytearray) -> bytearray:
+        """A copy with byte 0 inverted: for a sealed payload, a CRC wrong for every data ID."""
+        out = bytearray(data)
+        out[0] ^= 0xFF
+        return out
 
 
-def _spec(msg: Message) -> MessageSpec:
+def _spec(msg: Message, loop_s: float, fast: bool) -> MessageSpec:
     names = [s.name for s in msg.signals]
     counter = next((n for n in names if n.endswith("_Counter")), None)
     crc = next((n for n in names if n.endswith("_CRC")), None)
@@ -65,7 +287,10 @@ def _spec(msg: Message) -> MessageSpec:
         )
         if not ok:
             raise DbcError(f"{msg.name} is marked E2E profile 2 but lacks its CRC/counter layout")
-    return MessageSpec(msg, counter, crc, base, dbc.cycle_time_s(msg))
+    cycle_s = dbc.cycle_time_s(msg)
+    layout = FastLayout.of(msg) if fast and cycle_s <= loop_s else None
+    crc_function = profile2_crc if fast else library_profile2_crc
+    return MessageSpec(msg, counter, crc, base, cycle_s, layout, crc_function)
 
 
 @dataclass(frozen=True)
@@ -80,11 +305,17 @@ class Decoded:
 
 
 class Codec:
-    """DBC-driven codec shared by the plant and the ECU."""
+    """DBC-driven codec shared by the plant and the ECU.
 
-    def __init__(self, db: Database | None = None) -> None:
+    The messages with the DBC's shortest cycle time (the loop period, 1 ms) go through the fast
+    path, the others through cantools. ``fast=False`` sends everything through cantools,
+    CRC included: the reference the fast path is tested and timed against.
+    """
+
+    def __init__(self, db: Database | None = None, fast: bool = True) -> None:
         self.db = db or dbc.load_database()
-        self.specs = {m.name: _spec(m) for m in self.db.messages}
+        loop_s = min((dbc.cycle_time_s(m) for m in self.db.messages), default=0.0)
+        self.specs = {m.name: _spec(m, loop_s, fast) for m in self.db.messages}
         self._by_id = {s.frame_id: s for s in self.specs.values()}
 
     def spec(self, name: str) -> MessageSpec:
@@ -96,10 +327,9 @@ class Codec:
     def encode(
         self,
         name: str,
-        signals: dict[str, Any],
+        signals: Mapping[str, Any],
         counter: int | None = None,
         timestamp: float = 0.0,
-        corrupt_crc: bool = False,
     ) -> can.Message:
         """Pack signals (physical values) into a frame; counter and CRC are filled in here.
 
@@ -112,22 +342,12 @@ class Codec:
             values[spec.counter_signal] = (counter or 0) % 16
         if spec.crc_signal is not None:
             values[spec.crc_signal] = 0
-        for sig in spec.msg.signals:
-            v = values.get(sig.name)
-            if v is None or isinstance(v, str):
-                continue
-            lo = sig.minimum if sig.minimum is not None else v
-            hi = sig.maximum if sig.maximum is not None else v
-            values[sig.name] = min(max(v, lo), hi)
-        missing = [sig.name for sig in spec.msg.signals if sig.name not in values]
-        if missing:
-            raise FrameDecodeError(f"cannot encode {name}: missing signals {', '.join(missing)}")
-        try:
-            data = bytearray(spec.msg.encode(values, scaling=True, strict=False))
-        except Exception as e:
-            raise FrameDecodeError(f"cannot encode {name}: {e}") from e
+        layout = spec.layout
+        data = None if layout is None else layout.encode(values)
+        if data is None:
+            data = _cantools_encode(spec, values)
         if spec.data_id_base is not None:
-            data[0] = spec.crc_of(data) ^ (0xFF if corrupt_crc else 0)
+            data[0] = spec.crc_of(data)
         return can.Message(
             arbitration_id=spec.frame_id,
             is_extended_id=bool(spec.msg.is_extended_frame),
@@ -143,18 +363,49 @@ class Codec:
         spec = self._by_id.get(frame.arbitration_id)
         if spec is None:
             raise FrameDecodeError(f"unknown frame ID 0x{frame.arbitration_id:X}")
-        data = bytes(frame.data)
+        return self.decode_payload(spec, frame.data, frame.timestamp)
+
+    def decode_payload(
+        self, spec: MessageSpec, payload: bytes | bytearray, timestamp: float = 0.0
+    ) -> Decoded:
+        """Decode a payload as message ``spec`` (the frame ID already resolved).
+
+        Raises FrameDecodeError for a wrong length or a payload cantools cannot unpack.
+        """
+        data = bytes(payload)
         if len(data) != spec.dlc:
             raise FrameDecodeError(f"{spec.name}: DLC {len(data)} where the DBC says {spec.dlc}")
-        try:
-            # one plain message decodes to a flat signal dict (cantools' type is wider)
-            signals = cast(
-                dict[str, Any], spec.msg.decode(data, decode_choices=False, scaling=True)
-            )
-        except Exception as e:
-            raise FrameDecodeError(f"{spec.name}: cannot decode {data.hex()}: {e}") from e
+        layout = spec.layout
+        if layout is not None:
+            signals = layout.decode(data)
+        else:
+            try:
+                # one plain message decodes to a flat signal dict (cantools' type is wider)
+                signals = cast(
+                    dict[str, Any], spec.msg.decode(data, decode_choices=False, scaling=True)
+                )
+            except Exception as e:
+                raise FrameDecodeError(f"{spec.name}: cannot decode {data.hex()}: {e}") from e
         crc_ok = None
         if spec.data_id_base is not None:
             crc_ok = data[0] == spec.crc_of(data)
         counter = None if spec.counter_signal is None else int(signals[spec.counter_signal])
-        return Decoded(spec, dict(signals), counter, crc_ok, float(frame.timestamp))
+        return Decoded(spec, signals, counter, crc_ok, float(timestamp))
+
+
+def _cantools_encode(spec: MessageSpec, values: dict[str, Any]) -> bytearray:
+    """The reference packing: clip to the DBC range, then cantools. Modifies ``values``."""
+    for sig in spec.msg.signals:
+        v = values.get(sig.name)
+        if v is None or isinstance(v, str):
+            continue
+        lo = sig.minimum if sig.minimum is not None else v
+        hi = sig.maximum if sig.maximum is not None else v
+        values[sig.name] = min(max(v, lo), hi)
+    missing = [sig.name for sig in spec.msg.signals if sig.name not in values]
+    if missing:
+        raise FrameDecodeError(f"cannot encode {spec.name}: missing signals {', '.join(missing)}")
+    try:
+        return bytearray(spec.msg.encode(values, scaling=True, strict=False))
+    except Exception as e:
+        raise FrameDecodeError(f"cannot encode {spec.name}: {e}") from e

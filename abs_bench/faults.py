@@ -20,7 +20,7 @@ from __future__ import annotations
 import math
 import random
 from dataclasses import dataclass, field
-from typing import Any, cast
+from typing import Any
 
 import can
 
@@ -155,17 +155,13 @@ class FaultInjector:
                 self._held.append(_Held(t + s.delay_s, out))
                 out = None
             elif s.kind == "crc":
-                data = bytearray(out.data)
-                data[0] ^= 0xFF
-                out = _with_data(out, data)
+                out = _with_data(out, spec_msg.corrupt_crc(out.data))
             elif s.kind == "freeze":
                 prev = self._last_counter.get(name)
                 if prev is not None:
                     data = bytearray(out.data)
                     data[1] = (data[1] & 0xF0) | prev
-                    if spec_msg.data_id_base is not None:
-                        data[0] = spec_msg.crc_of(data)
-                    out = _with_data(out, data)
+                    out = _with_data(out, spec_msg.seal(data))
             elif s.kind == "range":
                 out = _with_data(out, _out_of_range(self.codec, name, bytes(out.data)))
             if out is not before:
@@ -173,15 +169,9 @@ class FaultInjector:
                 if s.kind != "stop" or hits == 0:  # a stop is one event, however long
                     self._record(s, t)
         if out is not None and spec_msg.counter_signal is not None:
-            self._last_counter[name] = (
-                out.data[1] & 0x0F
-                if spec_msg.data_id_base is not None
-                else int(
-                    cast(dict[str, Any], spec_msg.msg.decode(bytes(out.data)))[
-                        spec_msg.counter_signal
-                    ]
-                )
-            )
+            counter = self.codec.decode_payload(spec_msg, out.data).counter
+            assert counter is not None
+            self._last_counter[name] = counter
         return out
 
     def due(self, t: float) -> list[can.Message]:
@@ -217,7 +207,7 @@ def _with_data(frame: can.Message, data: bytearray) -> can.Message:
 def _out_of_range(codec: Codec, name: str, data: bytes) -> bytearray:
     """The payload with its first range-checked signal at the raw maximum (CRC recomputed)."""
     spec = codec.spec(name)
-    values = cast(dict[str, Any], dict(spec.msg.decode(data, decode_choices=False)))
+    values = dict(codec.decode_payload(spec, data).signals)
     skip = {spec.crc_signal, spec.counter_signal}
     for sig in spec.msg.signals:
         if sig.name in skip or sig.maximum is None:
@@ -226,8 +216,6 @@ def _out_of_range(codec: Codec, name: str, data: bytes) -> bytearray:
         phys = raw_max * sig.scale + sig.offset
         if phys > sig.maximum + 1e-9 and math.isfinite(phys):
             values[sig.name] = phys
-            out = bytearray(spec.msg.encode(values, strict=False))
-            if spec.data_id_base is not None:
-                out[0] = spec.crc_of(out)
-            return out
+            # cantools, not Codec.encode: this fault must not be clipped to the DBC range
+            return spec.seal(bytearray(spec.msg.encode(values, strict=False)))
     raise ConfigError(f"range fault: no signal of {name} can leave its DBC range")

@@ -3,7 +3,8 @@
 Hand-written because no library does it: python-can's ``Notifier`` never reports a receive
 timeout, cantools' ``Tester`` keeps no counters and ``cantools.autosar`` gives only the CRC.
 Everything is read from the DBC through :class:`~abs_bench.codec.MessageSpec`: cycle time, DLC,
-which signals are CRC and counter, and each signal's ``[min, max]``.
+which signals are CRC and counter, and each signal's ``[min, max]``. Frames are decoded only by
+the :class:`~abs_bench.codec.Codec` (the caller's ``Decoded``, or ``Codec.decode_payload``).
 
 The logic is pure. Time is the ``now`` argument (seconds) of :meth:`MessageSupervisor.on_frame`
 and :meth:`MessageSupervisor.poll`, so the same code runs on simulated time in lockstep and on
@@ -25,12 +26,12 @@ from __future__ import annotations
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from enum import StrEnum
-from typing import Any, TypedDict, cast
+from typing import Any, TypedDict
 
 import can
 
 from .codec import Codec, Decoded, MessageSpec
-from .errors import ConfigError
+from .errors import ConfigError, FrameDecodeError
 
 #: Default timeout as a multiple of the DBC cycle time. A convention, not a standard: 2.5x to 5x
 #: is common (SPEC 7). 3x tolerates two consecutive lost frames of a cyclic message before the
@@ -152,7 +153,10 @@ def _range_checks(spec: MessageSpec) -> tuple[tuple[str, float, float], ...]:
 
 
 class MessageSupervisor:
-    """Receive supervision of one DBC message; see the module docstring for the checks.
+    """Receive supervision of the DBC message ``name``; see the module docstring for the checks.
+
+    ``codec`` gives the message's spec and decodes a frame the caller did not decode already, so
+    the supervisor and the application never see two decodings of one frame.
 
     Counter rules (4-bit, mod 16), delta = (new - last accepted) mod 16: 0 REPEATED, 1 OK,
     2..max_delta+1 LOST (delta-1 frames), otherwise WRONG_SEQUENCE. Frames rejected before the
@@ -171,15 +175,35 @@ class MessageSupervisor:
     """
 
     __slots__ = (
-        "spec", "timeout_factor", "timeout_s", "max_delta_counter", "min_ok_init",
-        "min_ok_recover", "state", "lost_total", "timeouts", "last", "_counts", "_decode",
-        "_ranges", "_protected", "_dlc", "_counter_signal", "_last_counter", "_t_counter",
-        "_skipped", "_ok_run", "_t_ref", "_t_last_valid", "_timed_out", "_resync", "_unreported",
+        "spec",
+        "timeout_factor",
+        "timeout_s",
+        "max_delta_counter",
+        "min_ok_init",
+        "min_ok_recover",
+        "state",
+        "lost_total",
+        "timeouts",
+        "last",
+        "_counts",
+        "_decode",
+        "_ranges",
+        "_dlc",
+        "_last_counter",
+        "_t_counter",
+        "_skipped",
+        "_ok_run",
+        "_t_ref",
+        "_t_last_valid",
+        "_timed_out",
+        "_resync",
+        "_unreported",
     )
 
     def __init__(
         self,
-        spec: MessageSpec,
+        codec: Codec,
+        name: str,
         timeout_factor: float = DEFAULT_TIMEOUT_FACTOR,
         max_delta_counter: int = DEFAULT_MAX_DELTA_COUNTER,
         min_ok_init: int = 1,
@@ -195,6 +219,9 @@ class MessageSupervisor:
             raise ConfigError(
                 f"min_ok_init and min_ok_recover must be >= 1 (got {min_ok_init}, {min_ok_recover})"
             )
+        if name not in codec.specs:
+            raise ConfigError(f"cannot supervise {name!r}: not in the DBC")
+        spec = codec.spec(name)
         if not spec.cycle_s > 0.0:
             raise ConfigError(f"{spec.name} has no cycle time to supervise")
         self.spec = spec
@@ -204,10 +231,8 @@ class MessageSupervisor:
         self.min_ok_init = min_ok_init
         self.min_ok_recover = min_ok_recover
         self._ranges = _range_checks(spec)
-        self._protected = spec.data_id_base is not None
         self._dlc = spec.dlc
-        self._counter_signal = spec.counter_signal
-        self._decode = spec.msg.decode
+        self._decode = codec.decode_payload
         self.reset()
 
     def reset(self) -> None:
@@ -285,7 +310,7 @@ class MessageSupervisor:
         """Check one received frame of this message at time ``now``.
 
         Pass ``decoded`` when the caller already has it (``Codec.decode``) to avoid decoding
-        twice; otherwise the DBC decodes it here.
+        twice; otherwise the codec decodes it here, the same way.
         """
         self._expire(now)  # a gap poll() did not see is still a timeout
         data = frame.data
@@ -293,24 +318,9 @@ class MessageSupervisor:
             return self._finish(_WRONG_DLC, 0, None, now, None)
         if decoded is None:
             try:
-                # a fresh dict per call (no copy needed); a single message, never a container
-                signals = cast(
-                    dict[str, Any], self._decode(bytes(data), decode_choices=False, scaling=True)
-                )
-            except Exception:  # cantools raises several types for a payload it cannot unpack
+                decoded = self._decode(self.spec, data, frame.timestamp)
+            except FrameDecodeError:
                 return self._finish(_UNDECODABLE, 0, None, now, None)
-            crc_ok = None
-            if self._protected:
-                # cantools computes the CRC (crccheck); ~9 us, cheap enough at 3 frames/ms
-                crc_ok = data[0] == self.spec.crc_of(data)
-            csig = self._counter_signal
-            decoded = Decoded(
-                self.spec,
-                signals,
-                None if csig is None else int(signals[csig]),
-                crc_ok,
-                float(frame.timestamp),
-            )
         if decoded.crc_ok is False:
             return self._finish(_WRONG_CRC, 0, decoded, now, None)
 
@@ -435,12 +445,11 @@ class Supervisor:
         min_ok_init: int = 1,
         min_ok_recover: int = 3,
     ) -> None:
+        self.codec = codec
         self.messages: dict[str, MessageSupervisor] = {}
         for name in names:
-            if name not in codec.specs:
-                raise ConfigError(f"cannot supervise {name!r}: not in the DBC")
             self.messages[name] = MessageSupervisor(
-                codec.spec(name), timeout_factor, max_delta_counter, min_ok_init, min_ok_recover
+                codec, name, timeout_factor, max_delta_counter, min_ok_init, min_ok_recover
             )
         self._by_id = {m.spec.frame_id: m for m in self.messages.values()}
 

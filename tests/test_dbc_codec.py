@@ -140,8 +140,21 @@ def test_values_saturate_at_the_dbc_range(codec):
 
 
 def test_corrupted_crc_is_reported(codec):
-    f = codec.encode(dbc.BRAKE_CMD, CMD, counter=1, corrupt_crc=True)
+    f = codec.encode(dbc.BRAKE_CMD, CMD, counter=1)
+    spec = codec.spec(dbc.BRAKE_CMD)
+    f.data = spec.corrupt_crc(f.data)
     assert codec.decode(f).crc_ok is False
+    f.data = spec.seal(bytearray(f.data))
+    assert codec.decode(f).crc_ok is True
+
+
+def test_the_loop_messages_take_the_fast_path(codec):
+    """Chosen by the DBC's cycle time: every message at the loop period, no other."""
+    loop_s = min(s.cycle_s for s in codec.specs.values())
+    fast = {n for n, s in codec.specs.items() if s.layout is not None}
+    assert fast == {n for n, s in codec.specs.items() if s.cycle_s <= loop_s}
+    assert fast == {dbc.WHEEL_SPEED, dbc.LONG_ACCEL, dbc.BRAKE_CMD, dbc.PLANT_TRUTH}
+    assert all(s.layout is None for s in Codec(fast=False).specs.values())
 
 
 def test_decode_errors_are_project_errors(codec):

@@ -9,8 +9,8 @@ import can
 import pytest
 
 from abs_bench import dbc
-from abs_bench.codec import Codec, MessageSpec
-from abs_bench.errors import ConfigError
+from abs_bench.codec import Codec, Decoded, MessageSpec
+from abs_bench.errors import ConfigError, FrameDecodeError
 from abs_bench.supervision import (
     DEFAULT_TIMEOUT_FACTOR,
     E2EState,
@@ -27,19 +27,26 @@ def codec() -> Codec:
     return Codec()
 
 
+def corrupted(codec: Codec, name: str, frame: can.Message, corrupt: bool = True) -> can.Message:
+    """The frame with its CRC inverted, the codec's way (the one the crc fault uses)."""
+    if corrupt:
+        frame.data = codec.spec(name).corrupt_crc(frame.data)
+    return frame
+
+
 def ws(codec: Codec, k: int, counter: int | None = None, corrupt: bool = False) -> can.Message:
     """Wheel-speed frame of cycle k (counter k mod 16 unless given), stamped k * DT."""
-    return codec.encode(
+    frame = codec.encode(
         dbc.WHEEL_SPEED,
         {"WheelSpeed_Omega": 80.0 + 0.01 * k},
         counter=k if counter is None else counter,
         timestamp=k * DT,
-        corrupt_crc=corrupt,
     )
+    return corrupted(codec, dbc.WHEEL_SPEED, frame, corrupt)
 
 
 def brake(codec: Codec, k: int, torque: float = 1200.0, corrupt: bool = False) -> can.Message:
-    return codec.encode(
+    frame = codec.encode(
         dbc.BRAKE_CMD,
         {
             "BrakeCmd_EchoCounter": k % 16,
@@ -49,8 +56,8 @@ def brake(codec: Codec, k: int, torque: float = 1200.0, corrupt: bool = False) -
         },
         counter=k,
         timestamp=k * DT,
-        corrupt_crc=corrupt,
     )
+    return corrupted(codec, dbc.BRAKE_CMD, frame, corrupt)
 
 
 def brake_raw_torque(codec: Codec, k: int, raw: int) -> can.Message:
@@ -60,8 +67,9 @@ def brake_raw_torque(codec: Codec, k: int, raw: int) -> can.Message:
     data[2] = raw & 0xFF  # torque: start bit 16, 12 bits, little endian
     data[3] = (data[3] & 0xF0) | ((raw >> 8) & 0x0F)
     data[0] = spec.crc_of(data)
-    return can.Message(arbitration_id=spec.frame_id, is_extended_id=False, data=data,
-                       timestamp=k * DT)
+    return can.Message(
+        arbitration_id=spec.frame_id, is_extended_id=False, data=data, timestamp=k * DT
+    )
 
 
 def feed(sup: MessageSupervisor, frames: list[can.Message]) -> list[Outcome]:
@@ -69,7 +77,7 @@ def feed(sup: MessageSupervisor, frames: list[can.Message]) -> list[Outcome]:
 
 
 def test_clean_stream_is_ok_and_valid(codec: Codec) -> None:
-    sup = MessageSupervisor(codec.spec(dbc.WHEEL_SPEED))
+    sup = MessageSupervisor(codec, dbc.WHEEL_SPEED)
     assert sup.state is E2EState.NODATA
     for k in range(100):  # wraps the counter six times
         v = sup.on_frame(ws(codec, k), k * DT)
@@ -83,7 +91,7 @@ def test_clean_stream_is_ok_and_valid(codec: Codec) -> None:
 
 
 def test_state_machine_init_valid_invalid_recover(codec: Codec) -> None:
-    sup = MessageSupervisor(codec.spec(dbc.WHEEL_SPEED), min_ok_init=2, min_ok_recover=3)
+    sup = MessageSupervisor(codec, dbc.WHEEL_SPEED, min_ok_init=2, min_ok_recover=3)
     v = sup.on_frame(ws(codec, 0), 0.0)
     assert (v.outcome, v.state, v.usable) == (Outcome.OK, E2EState.INIT, False)
     v = sup.on_frame(ws(codec, 1), DT)
@@ -106,7 +114,7 @@ def test_state_machine_init_valid_invalid_recover(codec: Codec) -> None:
 
 
 def test_wrong_crc_on_first_bad_frame_and_not_counted_as_lost(codec: Codec) -> None:
-    sup = MessageSupervisor(codec.spec(dbc.WHEEL_SPEED))
+    sup = MessageSupervisor(codec, dbc.WHEEL_SPEED)
     out = feed(sup, [ws(codec, 0), ws(codec, 1), ws(codec, 2, corrupt=True), ws(codec, 3)])
     assert out == [Outcome.OK, Outcome.OK, Outcome.WRONG_CRC, Outcome.OK]
     assert sup.lost_total == 0
@@ -114,18 +122,28 @@ def test_wrong_crc_on_first_bad_frame_and_not_counted_as_lost(codec: Codec) -> N
 
 
 def test_repeated_counter(codec: Codec) -> None:
-    sup = MessageSupervisor(codec.spec(dbc.WHEEL_SPEED))
-    frames = [ws(codec, 0), ws(codec, 1), ws(codec, 2, counter=1), ws(codec, 3, counter=1),
-              ws(codec, 4)]
-    assert feed(sup, frames) == [Outcome.OK, Outcome.OK, Outcome.REPEATED, Outcome.REPEATED,
-                                 Outcome.OK]
+    sup = MessageSupervisor(codec, dbc.WHEEL_SPEED)
+    frames = [
+        ws(codec, 0),
+        ws(codec, 1),
+        ws(codec, 2, counter=1),
+        ws(codec, 3, counter=1),
+        ws(codec, 4),
+    ]
+    assert feed(sup, frames) == [
+        Outcome.OK,
+        Outcome.OK,
+        Outcome.REPEATED,
+        Outcome.REPEATED,
+        Outcome.OK,
+    ]
     assert sup.lost_total == 0  # the frozen frames arrived; nothing is missing
     assert sup.counts[Outcome.REPEATED] == 2
 
 
 @pytest.mark.parametrize("n_lost", [1, 2])
 def test_lost_frames_counted_and_still_usable(codec: Codec, n_lost: int) -> None:
-    sup = MessageSupervisor(codec.spec(dbc.WHEEL_SPEED))
+    sup = MessageSupervisor(codec, dbc.WHEEL_SPEED)
     for k in range(5):
         sup.on_frame(ws(codec, k), k * DT)
         assert not sup.poll(k * DT)
@@ -141,11 +159,15 @@ def test_lost_frames_counted_and_still_usable(codec: Codec, n_lost: int) -> None
 
 
 def test_wrong_sequence_jump_and_backwards_then_resync(codec: Codec) -> None:
-    sup = MessageSupervisor(codec.spec(dbc.WHEEL_SPEED))
+    sup = MessageSupervisor(codec, dbc.WHEEL_SPEED)
     feed(sup, [ws(codec, 0), ws(codec, 1)])
     v = sup.on_frame(ws(codec, 2, counter=1 + 4), 2 * DT)  # step 4 > max_delta + 1
     assert (v.outcome, v.lost, v.state, v.usable) == (
-        Outcome.WRONG_SEQUENCE, 0, E2EState.INVALID, False)
+        Outcome.WRONG_SEQUENCE,
+        0,
+        E2EState.INVALID,
+        False,
+    )
     assert sup.on_frame(ws(codec, 3, counter=6), 3 * DT).outcome is Outcome.OK  # resynced
     v = sup.on_frame(ws(codec, 4, counter=5), 4 * DT)  # backwards
     assert v.outcome is Outcome.WRONG_SEQUENCE
@@ -153,25 +175,33 @@ def test_wrong_sequence_jump_and_backwards_then_resync(codec: Codec) -> None:
 
 
 def test_max_delta_counter_is_configurable(codec: Codec) -> None:
-    sup = MessageSupervisor(codec.spec(dbc.WHEEL_SPEED), max_delta_counter=0)
+    sup = MessageSupervisor(codec, dbc.WHEEL_SPEED, max_delta_counter=0)
     feed(sup, [ws(codec, 0)])
     assert sup.on_frame(ws(codec, 1, counter=2), DT).outcome is Outcome.WRONG_SEQUENCE
 
 
 def test_wrong_dlc(codec: Codec) -> None:
-    sup = MessageSupervisor(codec.spec(dbc.WHEEL_SPEED))
+    sup = MessageSupervisor(codec, dbc.WHEEL_SPEED)
     feed(sup, [ws(codec, 0)])
     good = ws(codec, 1)
-    short = can.Message(arbitration_id=good.arbitration_id, is_extended_id=False,
-                        data=bytes(good.data)[:3], timestamp=DT)
+    short = can.Message(
+        arbitration_id=good.arbitration_id,
+        is_extended_id=False,
+        data=bytes(good.data)[:3],
+        timestamp=DT,
+    )
     v = sup.on_frame(short, DT)
     assert (v.outcome, v.decoded, v.state, v.usable) == (
-        Outcome.WRONG_DLC, None, E2EState.INVALID, False)
+        Outcome.WRONG_DLC,
+        None,
+        E2EState.INVALID,
+        False,
+    )
     assert sup.on_frame(ws(codec, 2), 2 * DT).outcome is Outcome.OK  # not counted as lost
 
 
 def test_out_of_range_above_dbc_max(codec: Codec) -> None:
-    sup = MessageSupervisor(codec.spec(dbc.BRAKE_CMD))
+    sup = MessageSupervisor(codec, dbc.BRAKE_CMD)
     feed(sup, [brake(codec, 0)])
     v = sup.on_frame(brake_raw_torque(codec, 1, 4000), DT)
     assert v.outcome is Outcome.OK  # the DBC max itself is in range
@@ -186,7 +216,7 @@ def test_out_of_range_above_dbc_max(codec: Codec) -> None:
 
 def test_full_scale_signal_is_not_out_of_range(codec: Codec) -> None:
     """Omega at its DBC max (the encoder saturates there) must not trip on float rounding."""
-    sup = MessageSupervisor(codec.spec(dbc.WHEEL_SPEED))
+    sup = MessageSupervisor(codec, dbc.WHEEL_SPEED)
     f = codec.encode(dbc.WHEEL_SPEED, {"WheelSpeed_Omega": 1e9}, counter=0)
     v = sup.on_frame(f, 0.0)
     assert v.decoded is not None
@@ -195,33 +225,60 @@ def test_full_scale_signal_is_not_out_of_range(codec: Codec) -> None:
 
 
 def test_undecodable(codec: Codec, monkeypatch: pytest.MonkeyPatch) -> None:
-    spec = codec.spec(dbc.WHEEL_SPEED)
+    """A payload cantools cannot unpack (a cantools-path message) is UNDECODABLE."""
+    spec = codec.spec(dbc.BENCH_CTRL)
+    assert spec.layout is None  # decoded by cantools, not by the fast path
+    good = codec.encode(
+        dbc.BENCH_CTRL,
+        {"BenchCtrl_State": 2, "BenchCtrl_Lockstep": 1, "BenchCtrl_RunId": 7, "BenchCtrl_Step": 0},
+    )
 
     def broken(*args: object, **kwargs: object) -> None:
         raise ValueError("garbage")
 
     monkeypatch.setattr(spec.msg, "decode", broken)
-    sup = MessageSupervisor(spec)
-    v = sup.on_frame(ws(codec, 0), 0.0)
+    sup = MessageSupervisor(codec, spec.name)
+    v = sup.on_frame(good, 0.0)
     assert (v.outcome, v.decoded, v.usable) == (Outcome.UNDECODABLE, None, False)
 
 
+def test_supervision_decodes_only_through_the_codec(monkeypatch: pytest.MonkeyPatch) -> None:
+    """No second decode path: whatever the codec says about a payload is what supervision sees."""
+    codec = Codec()
+    frame = ws(codec, 0)
+    calls: list[bytes] = []
+
+    def refuse(spec: MessageSpec, payload: bytes, timestamp: float = 0.0) -> Decoded:
+        calls.append(bytes(payload))
+        raise FrameDecodeError("refused")
+
+    monkeypatch.setattr(codec, "decode_payload", refuse)
+    sup = MessageSupervisor(codec, dbc.WHEEL_SPEED)
+    v = sup.on_frame(frame, 0.0)
+    assert (v.outcome, v.decoded, v.usable) == (Outcome.UNDECODABLE, None, False)
+    assert calls == [bytes(frame.data)]
+
+
 def test_decoded_from_the_caller_gives_the_same_verdict(codec: Codec) -> None:
-    a = MessageSupervisor(codec.spec(dbc.WHEEL_SPEED))
-    b = MessageSupervisor(codec.spec(dbc.WHEEL_SPEED))
+    a = MessageSupervisor(codec, dbc.WHEEL_SPEED)
+    b = MessageSupervisor(codec, dbc.WHEEL_SPEED)
     frames = [ws(codec, 0), ws(codec, 1, corrupt=True), ws(codec, 3), ws(codec, 4, counter=3)]
     for f in frames:
         va = a.on_frame(f, f.timestamp)
         vb = b.on_frame(f, f.timestamp, codec.decode(f))
-        assert (va.outcome, va.lost, va.state, va.usable) == (vb.outcome, vb.lost, vb.state,
-                                                               vb.usable)
+        assert (va.outcome, va.lost, va.state, va.usable) == (
+            vb.outcome,
+            vb.lost,
+            vb.state,
+            vb.usable,
+        )
 
 
 @pytest.mark.parametrize("gap", [4, 10, 20, 40])
 def test_timeout_within_bound_and_recovery(codec: Codec, gap: int) -> None:
     """Frames stop after cycle 9; ``gap`` cycles are missing; poll runs every cycle."""
     spec = codec.spec(dbc.WHEEL_SPEED)
-    sup = MessageSupervisor(spec)
+    sup = MessageSupervisor(codec, spec.name)
     bound = DEFAULT_TIMEOUT_FACTOR * spec.cycle_s + spec.cycle_s
     last_ok = 9
     fired = []
@@ -249,7 +306,7 @@ def test_timeout_within_bound_and_recovery(codec: Codec, gap: int) -> None:
 
 
 def test_timeout_state_and_flag(codec: Codec) -> None:
-    sup = MessageSupervisor(codec.spec(dbc.WHEEL_SPEED))
+    sup = MessageSupervisor(codec, dbc.WHEEL_SPEED)
     sup.on_frame(ws(codec, 0), 0.0)
     assert not sup.poll(3 * DT) and not sup.timed_out
     assert sup.poll(4 * DT) and sup.timed_out and sup.state is E2EState.INVALID
@@ -258,13 +315,13 @@ def test_timeout_state_and_flag(codec: Codec) -> None:
 
 
 def test_no_timeout_before_arm_or_first_frame(codec: Codec) -> None:
-    sup = MessageSupervisor(codec.spec(dbc.BRAKE_CMD))
+    sup = MessageSupervisor(codec, dbc.BRAKE_CMD)
     assert not any(sup.poll(k * DT) for k in range(1000))
     assert sup.state is E2EState.NODATA
 
 
 def test_arm_times_out_a_message_never_received(codec: Codec) -> None:
-    sup = MessageSupervisor(codec.spec(dbc.BRAKE_CMD))
+    sup = MessageSupervisor(codec, dbc.BRAKE_CMD)
     t0 = 0.5
     sup.arm(t0)
     fired = [k for k in range(10) if sup.poll(t0 + k * DT)]
@@ -278,7 +335,7 @@ def test_arm_times_out_a_message_never_received(codec: Codec) -> None:
 
 
 def test_gap_seen_only_by_a_late_frame_is_still_a_timeout(codec: Codec) -> None:
-    sup = MessageSupervisor(codec.spec(dbc.WHEEL_SPEED))
+    sup = MessageSupervisor(codec, dbc.WHEEL_SPEED)
     feed(sup, [ws(codec, k) for k in range(5)])
     v = sup.on_frame(ws(codec, 15), 15 * DT)  # nobody polled in between
     assert v.outcome is Outcome.OK and v.state is E2EState.INVALID and not v.usable
@@ -289,7 +346,7 @@ def test_gap_seen_only_by_a_late_frame_is_still_a_timeout(codec: Codec) -> None:
 
 
 def test_frozen_counter_long_gives_repeats_and_one_timeout(codec: Codec) -> None:
-    sup = MessageSupervisor(codec.spec(dbc.WHEEL_SPEED))
+    sup = MessageSupervisor(codec, dbc.WHEEL_SPEED)
     n_frozen = 10
     polls = 0
     for k in range(30):
@@ -307,13 +364,18 @@ def test_unprotected_message_with_counter(codec: Codec) -> None:
     """EcuEstimate: no CRC, but an alive counter and a 20 ms cycle."""
     spec = codec.spec(dbc.ECU_ESTIMATE)
     assert spec.crc_signal is None and spec.counter_signal is not None
-    sup = MessageSupervisor(spec)
+    sup = MessageSupervisor(codec, spec.name)
     cyc = spec.cycle_s
 
     def est(k: int, counter: int | None = None) -> can.Message:
-        values = {"EcuEstimate_VxHat": 20.0, "EcuEstimate_ThetaHat": 1.0,
-                  "EcuEstimate_Sigma0Hat": 180.0, "EcuEstimate_Slip": 0.1,
-                  "EcuEstimate_LambdaD": 0.12, "EcuEstimate_Coasting": 0}
+        values = {
+            "EcuEstimate_VxHat": 20.0,
+            "EcuEstimate_ThetaHat": 1.0,
+            "EcuEstimate_Sigma0Hat": 180.0,
+            "EcuEstimate_Slip": 0.1,
+            "EcuEstimate_LambdaD": 0.12,
+            "EcuEstimate_Coasting": 0,
+        }
         return codec.encode(dbc.ECU_ESTIMATE, values, counter=k if counter is None else counter)
 
     assert sup.on_frame(est(0), 0.0).outcome is Outcome.OK
@@ -329,9 +391,11 @@ def test_unprotected_message_without_counter(codec: Codec) -> None:
     """BenchCtrl: no CRC, no counter; its 3-bit State can exceed the DBC max 4."""
     spec = codec.spec(dbc.BENCH_CTRL)
     assert spec.counter_signal is None and spec.crc_signal is None
-    sup = MessageSupervisor(spec)
-    good = codec.encode(dbc.BENCH_CTRL, {"BenchCtrl_State": 2, "BenchCtrl_Lockstep": 1,
-                                             "BenchCtrl_RunId": 7, "BenchCtrl_Step": 0})
+    sup = MessageSupervisor(codec, spec.name)
+    good = codec.encode(
+        dbc.BENCH_CTRL,
+        {"BenchCtrl_State": 2, "BenchCtrl_Lockstep": 1, "BenchCtrl_RunId": 7, "BenchCtrl_Step": 0},
+    )
     bad = bytearray(good.data)
     bad[0] = (bad[0] & 0xF8) | 7
     bad_frame = can.Message(arbitration_id=spec.frame_id, is_extended_id=False, data=bad)
@@ -369,8 +433,12 @@ def test_mixed_faults_counts_equal_injected(codec: Codec) -> None:
             now = k * DT
             expected = Outcome.LOST
         elif fault:
-            expected = {"crc": Outcome.WRONG_CRC, "repeat": Outcome.REPEATED,
-                        "dlc": Outcome.WRONG_DLC, "range": Outcome.OUT_OF_RANGE}[fault]
+            expected = {
+                "crc": Outcome.WRONG_CRC,
+                "repeat": Outcome.REPEATED,
+                "dlc": Outcome.WRONG_DLC,
+                "range": Outcome.OUT_OF_RANGE,
+            }[fault]
         else:
             expected = Outcome.OK
         if fault == "crc":
@@ -378,8 +446,11 @@ def test_mixed_faults_counts_equal_injected(codec: Codec) -> None:
         elif fault == "repeat":
             frame = brake(codec, k - 1)
         elif fault == "dlc":
-            frame = can.Message(arbitration_id=spec.frame_id, is_extended_id=False,
-                                data=bytes(brake(codec, k).data)[:2])
+            frame = can.Message(
+                arbitration_id=spec.frame_id,
+                is_extended_id=False,
+                data=bytes(brake(codec, k).data)[:2],
+            )
         elif fault == "range":
             frame = brake_raw_torque(codec, k, 4001 + rng.randrange(95))
         else:
@@ -415,8 +486,9 @@ def test_supervisor_dispatch_poll_and_summary(codec: Codec) -> None:
     summary = sup.summary()
     json.dumps(summary)  # JSON-ready
     assert summary[dbc.WHEEL_SPEED]["counts"]["ok"] == 10
-    assert summary[dbc.LONG_ACCEL]["counts"] == {o.value: (5 if o is Outcome.OK else 0)
-                                                 for o in Outcome}
+    assert summary[dbc.LONG_ACCEL]["counts"] == {
+        o.value: (5 if o is Outcome.OK else 0) for o in Outcome
+    }
     assert summary[dbc.LONG_ACCEL]["state"] == "invalid"
     assert summary[dbc.LONG_ACCEL]["timeouts"][0]["t_detected"] == pytest.approx(8 * DT)
     assert summary[dbc.LONG_ACCEL]["timeout_ms"] == pytest.approx(3.0)
@@ -433,10 +505,12 @@ def test_supervisor_arm_subset(codec: Codec) -> None:
 def test_bad_configuration_is_rejected(codec: Codec) -> None:
     spec: MessageSpec = codec.spec(dbc.WHEEL_SPEED)
     with pytest.raises(ConfigError):
-        MessageSupervisor(spec, timeout_factor=1.0)
+        MessageSupervisor(codec, spec.name, timeout_factor=1.0)
     with pytest.raises(ConfigError):
-        MessageSupervisor(spec, max_delta_counter=15)
+        MessageSupervisor(codec, spec.name, max_delta_counter=15)
     with pytest.raises(ConfigError):
-        MessageSupervisor(spec, min_ok_recover=0)
+        MessageSupervisor(codec, spec.name, min_ok_recover=0)
     with pytest.raises(ConfigError):
         Supervisor(codec, ["ABS_NoSuchMessage"])
+    with pytest.raises(ConfigError, match="not in the DBC"):
+        MessageSupervisor(codec, "ABS_NoSuchMessage")
