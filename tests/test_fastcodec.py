@@ -1,0 +1,294 @@
+"""The fast path is cantools, bit for bit: property-based proof (Hypothesis).
+
+The reference is ``Codec(fast=False)``: the pre-fast-path codec, clipping then cantools for the
+packing and ``cantools.autosar.compute_profile2_crc`` for the CRC. The fast ``Codec()`` must give
+the same payload bytes (or raise the same error) for every input, and decode every payload of the
+right length, good CRC or not, to the same signals, counter and ``crc_ok``. Example counts are
+bounded so the file runs in seconds on a slow shared VM; no test looks at a clock.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import can
+import cantools
+import numpy as np
+import pytest
+from cantools.autosar import compute_profile2_crc
+from cantools.database.can import Database, Signal
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from abs_bench.codec import _CRC8_TABLE, Codec, MessageSpec, library_profile2_crc, profile2_crc
+from abs_bench.supervision import Supervisor
+
+FAST = Codec()
+REF = Codec(fast=False)
+LOOP = sorted(n for n, s in FAST.specs.items() if s.layout is not None)
+
+# A DBC with what the bench's own does not exercise: big-endian, signed with offset, an integer
+# scale (cantools' LinearIntegerConversion), a value table, plus two messages the fast path must
+# refuse (a float signal, mixed byte orders), all at the 1 ms loop period.
+SYNTH_DBC = """VERSION ""
+NS_ :
+BS_:
+BU_: A B
+BO_ 16 Big: 8 A
+ SG_ BeSigned : 7|12@0- (0.01,-5) [-25|15] "" B
+ SG_ BeInt : 11|10@0+ (2,-10) [-10|2000] "" B
+ SG_ BeChoice : 17|3@0+ (1,0) [0|5] "" B
+ SG_ BeWide : 39|24@0- (0.001,100) [-8000|8000] "" B
+BO_ 17 Little: 8 A
+ SG_ LeSigned : 0|7@1- (1,0) [-60|60] "" B
+ SG_ LeOffset : 7|13@1+ (0.5,-1000) [-1000|3000] "" B
+ SG_ LeTop : 40|24@1+ (0.0001,0) [0|1677] "" B
+BO_ 18 Floaty: 4 A
+ SG_ F : 0|32@1- (1,0) [-1|1] "" B
+BO_ 19 Mixed: 4 A
+ SG_ M1 : 0|8@1+ (1,0) [0|255] "" B
+ SG_ M2 : 23|8@0+ (1,0) [0|255] "" B
+BO_ 20 Slow: 2 A
+ SG_ S : 0|8@1+ (1,0) [0|255] "" B
+BA_DEF_ BO_ "GenMsgCycleTime" INT 0 65535;
+BA_DEF_DEF_ "GenMsgCycleTime" 0;
+BA_ "GenMsgCycleTime" BO_ 16 1;
+BA_ "GenMsgCycleTime" BO_ 17 1;
+BA_ "GenMsgCycleTime" BO_ 18 1;
+BA_ "GenMsgCycleTime" BO_ 19 1;
+BA_ "GenMsgCycleTime" BO_ 20 10;
+VAL_ 16 BeChoice 0 "Off" 1 "On" 5 "Error" ;
+SIG_VALTYPE_ 18 F : 1;
+"""
+_SYNTH_DB = cantools.database.load_string(SYNTH_DBC, database_format="dbc")
+assert isinstance(_SYNTH_DB, Database)
+SYNTH_FAST = Codec(_SYNTH_DB)
+SYNTH_REF = Codec(_SYNTH_DB, fast=False)
+SYNTH_LOOP = ["Big", "Little"]
+
+PROPERTY = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+
+
+def _raw_range(sig: Signal) -> tuple[int, int]:
+    if sig.is_signed:
+        return -(1 << (sig.length - 1)), (1 << (sig.length - 1)) - 1
+    return 0, (1 << sig.length) - 1
+
+
+def physical_values(sig: Signal) -> st.SearchStrategy[Any]:
+    """Inside, at the edges of and far outside the DBC range, on and between raw steps."""
+    assert sig.minimum is not None and sig.maximum is not None
+    lo, hi = float(sig.minimum), float(sig.maximum)
+    span = hi - lo or 1.0
+    raw_lo, raw_hi = _raw_range(sig)
+    scale, offset = sig.scale, sig.offset
+    special = [lo, hi, -0.0, math.nan, math.inf, -math.inf, True, False]
+    strategies: list[st.SearchStrategy[Any]] = [
+        st.floats(lo - span, hi + span),  # beyond either end: clipped
+        st.integers(raw_lo, raw_hi).map(lambda r: r * scale + offset),  # on a step
+        st.integers(raw_lo, raw_hi).map(lambda r: (r + 0.5) * scale + offset),  # rounding ties
+        st.integers(math.floor(lo - span), math.ceil(hi + span)),
+        st.sampled_from(special),
+        st.floats(),  # anything: huge, subnormal, NaN
+        st.floats(lo - span, hi + span).map(np.float64),  # what numpy callers pass
+    ]
+    if sig.choices:
+        strategies.append(st.sampled_from([str(c) for c in sig.choices.values()]))
+    return st.one_of(strategies)
+
+
+def signal_dicts(spec: MessageSpec) -> st.SearchStrategy[dict[str, Any]]:
+    skip = {spec.crc_signal, spec.counter_signal}
+    return st.fixed_dictionaries(
+        {s.name: physical_values(s) for s in spec.msg.signals if s.name not in skip}
+    )
+
+
+def outcome(codec: Codec, name: str, values: dict[str, Any], counter: Any) -> tuple[Any, ...]:
+    """The encoded payload, or the error raised (type and message), for comparison."""
+    try:
+        frame = codec.encode(name, values, counter=counter)
+    except Exception as e:
+        return ("error", type(e), str(e))
+    return ("ok", bytes(frame.data), frame.arbitration_id, frame.is_extended_id)
+
+
+def assert_fast_path_taken(codec: Codec, name: str, values: dict[str, Any], counter: int) -> None:
+    """For finite numbers the layout itself packs (no hand-over), and seals to the same bytes."""
+    if not all(isinstance(v, (int, float)) and math.isfinite(v) for v in values.values()):
+        return
+    spec = codec.spec(name)
+    assert spec.layout is not None
+    full = dict(values)
+    if spec.counter_signal is not None:
+        full[spec.counter_signal] = counter
+    if spec.crc_signal is not None:
+        full[spec.crc_signal] = 0
+    packed = spec.layout.encode(full)
+    assert packed is not None
+    assert bytes(spec.seal(packed)) == bytes(codec.encode(name, values, counter=counter).data)
+
+
+def typed(signals: dict[str, Any]) -> list[tuple[str, type, Any]]:
+    """Signal items with their types: 5 and 5.0 are not the same decoding."""
+    return [(k, type(v), v) for k, v in signals.items()]
+
+
+def assert_same_decode(fast: Codec, ref: Codec, frame: can.Message) -> None:
+    a, b = fast.decode(frame), ref.decode(frame)
+    assert typed(a.signals) == typed(b.signals)
+    assert (a.counter, a.crc_ok, a.timestamp, a.spec.name) == (
+        b.counter,
+        b.crc_ok,
+        b.timestamp,
+        b.spec.name,
+    )
+
+
+# --- encode --------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("name", LOOP)
+@PROPERTY
+@given(data=st.data())
+def test_encode_equals_cantools_for_every_counter(name: str, data: st.DataObject) -> None:
+    values = data.draw(signal_dicts(FAST.spec(name)))
+    extra = data.draw(st.one_of(st.none(), st.integers(-100, 100)))
+    for counter in [*range(16), extra]:
+        expected = outcome(REF, name, values, counter)
+        assert outcome(FAST, name, values, counter) == expected
+        if expected[0] == "ok":
+            frame = FAST.encode(name, values, counter=counter)
+            assert_same_decode(FAST, REF, frame)
+    assert_fast_path_taken(FAST, name, values, 7)
+
+
+@pytest.mark.parametrize("name", SYNTH_LOOP)
+@PROPERTY
+@given(data=st.data())
+def test_encode_equals_cantools_on_other_layouts(name: str, data: st.DataObject) -> None:
+    values = data.draw(signal_dicts(SYNTH_FAST.spec(name)))
+    assert outcome(SYNTH_FAST, name, values, None) == outcome(SYNTH_REF, name, values, None)
+    assert_fast_path_taken(SYNTH_FAST, name, values, 0)
+
+
+def test_errors_and_fallbacks_match(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Missing signals, None, strings: the fast path hands over, the same error comes out."""
+    ws = "ABS_WheelSpeed"
+    for values in ({}, {"WheelSpeed_Omega": None}, {"WheelSpeed_Omega": "fast"}):
+        expected = outcome(REF, ws, values, 3)
+        assert expected[0] == "error"
+        assert outcome(FAST, ws, values, 3) == expected
+    cmd = {
+        "BrakeCmd_Torque": 10.0,
+        "BrakeCmd_AbsActive": 0,
+        "BrakeCmd_Status": "AbsControl",  # a value-table name: cantools resolves it
+        "BrakeCmd_EchoCounter": 0,
+    }
+    assert outcome(FAST, "ABS_BrakeCmd", cmd, 1) == outcome(REF, "ABS_BrakeCmd", cmd, 1)
+    assert outcome(FAST, "ABS_BrakeCmd", cmd, 1)[0] == "ok"
+    nan = outcome(FAST, ws, {"WheelSpeed_Omega": math.nan}, 0)
+    assert nan == outcome(REF, ws, {"WheelSpeed_Omega": math.nan}, 0)
+    assert nan[0] == "error"
+
+
+def test_only_the_modelled_layouts_are_fast() -> None:
+    fast = {n for n, s in SYNTH_FAST.specs.items() if s.layout is not None}
+    assert fast == set(SYNTH_LOOP)  # float, mixed byte order and the 10 ms message: cantools
+
+
+# --- decode --------------------------------------------------------------------------------
+
+
+def payloads(codec: Codec, name: str) -> st.SearchStrategy[bytes]:
+    """Any bytes of the DLC; half of them with the CRC made right, so both crc_ok values occur."""
+    spec = codec.spec(name)
+    raw = st.binary(min_size=spec.dlc, max_size=spec.dlc)
+    if spec.data_id_base is None:
+        return raw
+    return st.one_of(raw, raw.map(lambda b: bytes(spec.seal(bytearray(b)))))
+
+
+@pytest.mark.parametrize("name", LOOP)
+@PROPERTY
+@given(data=st.data())
+def test_decode_equals_cantools_for_any_payload(name: str, data: st.DataObject) -> None:
+    payload = data.draw(payloads(FAST, name))
+    spec = FAST.spec(name)
+    frame = can.Message(arbitration_id=spec.frame_id, is_extended_id=False, data=payload)
+    assert_same_decode(FAST, REF, frame)
+
+
+@pytest.mark.parametrize("name", SYNTH_LOOP)
+@PROPERTY
+@given(data=st.data())
+def test_decode_equals_cantools_on_other_layouts(name: str, data: st.DataObject) -> None:
+    spec = SYNTH_FAST.spec(name)
+    payload = data.draw(st.binary(min_size=spec.dlc, max_size=spec.dlc))
+    frame = can.Message(arbitration_id=spec.frame_id, is_extended_id=False, data=payload)
+    assert_same_decode(SYNTH_FAST, SYNTH_REF, frame)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    frames=st.lists(
+        st.tuples(st.sampled_from(LOOP), st.data()),
+        min_size=1,
+        max_size=40,
+    )
+)
+def test_supervision_verdicts_do_not_depend_on_the_path(frames: list[Any]) -> None:
+    """Random payloads through a Supervisor on each codec: the same outcome for every frame."""
+    fast, ref = Supervisor(FAST, LOOP), Supervisor(REF, LOOP)
+    for k, (name, data) in enumerate(frames):
+        spec = FAST.spec(name)
+        payload = data.draw(payloads(FAST, name))
+        frame = can.Message(arbitration_id=spec.frame_id, is_extended_id=False, data=payload)
+        a, b = fast.on_frame(frame, k * 1e-3), ref.on_frame(frame, k * 1e-3)
+        assert a is not None and b is not None
+        assert (a.outcome, a.lost, a.state, a.usable) == (b.outcome, b.lost, b.state, b.usable)
+    assert fast.summary() == ref.summary()
+
+
+# --- CRC -----------------------------------------------------------------------------------
+
+
+@settings(max_examples=200, deadline=None)
+@given(payload=st.binary(min_size=2, max_size=64))
+def test_table_crc_equals_cantools_for_every_data_id(payload: bytes) -> None:
+    for data_id in range(256):
+        assert profile2_crc(payload, data_id) == compute_profile2_crc(payload, data_id)
+
+
+def test_table_crc_on_every_two_byte_input() -> None:
+    """Exhaustive over the shortest profile 2 input: every byte 1 and every data ID."""
+    for b1 in range(256):
+        payload = bytes([0x5A, b1])
+        for data_id in range(256):
+            assert profile2_crc(payload, data_id) == compute_profile2_crc(payload, data_id)
+
+
+def test_table_is_the_crc8_of_single_bytes() -> None:
+    assert len(_CRC8_TABLE) == 256 and _CRC8_TABLE[0] == 0
+    assert len(set(_CRC8_TABLE)) == 256  # a CRC step is a bijection on bytes
+    with pytest.raises(ValueError):
+        library_profile2_crc(b"\x00", 0)
+    with pytest.raises(ValueError):
+        profile2_crc(b"\x00", 0)
+
+
+@pytest.mark.parametrize("name", sorted(n for n, s in FAST.specs.items() if s.data_id_base))
+@settings(max_examples=60, deadline=None)
+@given(data=st.data())
+def test_crc_of_uses_the_per_counter_data_id(name: str, data: st.DataObject) -> None:
+    spec = FAST.spec(name)
+    assert spec.data_id_base is not None
+    payload = bytearray(data.draw(st.binary(min_size=spec.dlc, max_size=spec.dlc)))
+    for counter in range(16):
+        payload[1] = (payload[1] & 0xF0) | counter
+        expected = compute_profile2_crc(bytes(payload), (spec.data_id_base + counter) % 256)
+        assert spec.crc_of(payload) == expected == REF.spec(name).crc_of(payload)
+        sealed = spec.seal(bytearray(payload))
+        assert sealed[0] == expected and sealed[1:] == payload[1:]
+        assert spec.corrupt_crc(sealed)[0] == expected ^ 0xFF
