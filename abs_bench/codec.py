@@ -187,22 +187,40 @@ class FastLayout:
         """
         word = 0
         try:
-            for f in self.fields:
-                v = values[f.name]
+            # positional unpacking: several times cheaper than NamedTuple attribute reads
+            for (
+                name,
+                lo,
+                hi,
+                kind,
+                scale,
+                offset,
+                to_raw,
+                rmin,
+                rmax,
+                shift,
+                mask,
+                _,
+                _,
+            ) in self.fields:
+                v = values[name]
                 if not isinstance(v, (int, float)):
                     return None
-                v = min(max(v, f.minimum), f.maximum)
-                kind = f.kind
+                # min(max(v, lo), hi) as Codec's reference path writes it, without two calls
+                if lo > v:
+                    v = lo
+                if hi < v:
+                    v = hi
                 raw: int | float
                 if kind == _LINEAR:
-                    raw = round((v - f.offset) / f.scale)
+                    raw = round((v - offset) / scale)
                 elif kind == _IDENTITY:
                     raw = round(v)
                 else:
-                    raw = f.to_raw(v)
-                if not isinstance(raw, int) or raw < f.raw_min or raw > f.raw_max:
+                    raw = to_raw(v)
+                if not isinstance(raw, int) or raw < rmin or raw > rmax:
                     return None
-                word |= (raw & f.mask) << f.shift
+                word |= (raw & mask) << shift
         except (KeyError, ValueError, OverflowError, TypeError, ZeroDivisionError):
             return None  # missing signal, NaN, ...: cantools raises the error the caller sees
         return bytearray(word.to_bytes(self.length, self.byteorder))
@@ -211,11 +229,11 @@ class FastLayout:
         """Physical values of a payload of exactly ``length`` bytes, as cantools decodes them."""
         word = int.from_bytes(data, self.byteorder)
         out: dict[str, Any] = {}
-        for f in self.fields:
-            raw = (word >> f.shift) & f.mask
-            if raw & f.sign_bit:
-                raw -= f.span
-            out[f.name] = raw if f.kind == _IDENTITY else raw * f.scale + f.offset
+        for name, _, _, kind, scale, offset, _, _, _, shift, mask, sign_bit, span in self.fields:
+            raw = (word >> shift) & mask
+            if raw & sign_bit:
+                raw -= span
+            out[name] = raw if kind == _IDENTITY else raw * scale + offset
         return out
 
 
