@@ -22,6 +22,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from abs_bench.codec import _CRC8_TABLE, Codec, MessageSpec, library_profile2_crc, profile2_crc
+from abs_bench.faults import FaultInjector, parse
 from abs_bench.supervision import Supervisor
 
 FAST = Codec()
@@ -191,6 +192,10 @@ def test_errors_and_fallbacks_match(monkeypatch: pytest.MonkeyPatch) -> None:
     nan = outcome(FAST, ws, {"WheelSpeed_Omega": math.nan}, 0)
     assert nan == outcome(REF, ws, {"WheelSpeed_Omega": math.nan}, 0)
     assert nan[0] == "error"
+    for inf in (math.inf, -math.inf):  # clipped to the range like any other value
+        assert outcome(FAST, ws, {"WheelSpeed_Omega": inf}, 0)[0] == "ok"
+    top = FAST.decode(FAST.encode(ws, {"WheelSpeed_Omega": math.inf}, 0))
+    assert top.signals["WheelSpeed_Omega"] == pytest.approx(300.0)
 
 
 def test_only_the_modelled_layouts_are_fast() -> None:
@@ -292,3 +297,48 @@ def test_crc_of_uses_the_per_counter_data_id(name: str, data: st.DataObject) -> 
         sealed = spec.seal(bytearray(payload))
         assert sealed[0] == expected and sealed[1:] == payload[1:]
         assert spec.corrupt_crc(sealed)[0] == expected ^ 0xFF
+
+
+# --- callers -------------------------------------------------------------------------------
+
+
+def _faulted_frames(codec: Codec) -> list[tuple[str, bytes | None]]:
+    faults = (
+        "crc:ABS_LongAccel:at=0.005,count=3",
+        "freeze:ABS_WheelSpeed:at=0.01,count=4",
+        "range:ABS_BrakeCmd:at=0.02,count=2",
+        "drop:ABS_PlantTruth:share=0.3,seed=2",
+        "freeze:ABS_EcuEstimate:at=0.0,count=2",
+    )
+    inj = FaultInjector(tuple(parse(f, codec) for f in faults), codec)
+    out: list[tuple[str, bytes | None]] = []
+    for k in range(60):
+        t = k * 1e-3
+        sent = {
+            "ABS_WheelSpeed": {"WheelSpeed_Omega": 3.0 * k},
+            "ABS_LongAccel": {"LongAccel_Ax": -0.7 * k},
+            "ABS_PlantTruth": {"PlantTruth_Vx": 1.5 * k, "PlantTruth_Theta": 0.1 * k},
+            "ABS_BrakeCmd": {
+                "BrakeCmd_Torque": 80.0 * k,
+                "BrakeCmd_AbsActive": k % 2,
+                "BrakeCmd_Status": k % 8,
+                "BrakeCmd_EchoCounter": k % 16,
+            },
+            "ABS_EcuEstimate": {
+                "EcuEstimate_VxHat": 20.0,
+                "EcuEstimate_ThetaHat": 1.0,
+                "EcuEstimate_Sigma0Hat": 180.0,
+                "EcuEstimate_Slip": 0.1,
+                "EcuEstimate_LambdaD": 0.12,
+                "EcuEstimate_Coasting": 0,
+            },
+        }
+        for name, values in sent.items():
+            frame = inj.apply(name, codec.encode(name, values, counter=k, timestamp=t), t)
+            out.append((name, None if frame is None else bytes(frame.data)))
+    return out
+
+
+def test_fault_injection_is_the_same_on_either_path() -> None:
+    """faults.py goes through the codec's helpers: the same frames from the fast codec."""
+    assert _faulted_frames(FAST) == _faulted_frames(REF)
