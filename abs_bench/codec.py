@@ -44,12 +44,13 @@ def library_profile2_crc(data: bytes | bytearray, data_id: int) -> int:
 def _derive_crc8_table() -> tuple[int, ...]:
     """The CRC's byte table, read off cantools' CRC rather than typed in from the polynomial.
 
-    Any 8-bit CRC (whatever polynomial, init and final XOR) runs ``reg = T[reg ^ byte]`` over
-    the bytes from ``reg = init`` and returns ``reg ^ xorout``, where ``T`` is GF(2)-linear
+    Any 8-bit CRC (whatever polynomial, init and final XOR; input and output reflected alike,
+    CRC-8/AUTOSAR reflects neither) runs ``reg = T[reg ^ byte]`` over the bytes from
+    ``reg = init`` and returns ``reg ^ xorout``, where ``T`` is GF(2)-linear
     (``T[a ^ b] = T[a] ^ T[b]``). cantools' profile 2 CRC over the payload ``00 00`` and data ID
     ``d`` runs over the two bytes ``00 d``: ``T[T[init] ^ d] ^ xorout``. XOR-ing the result for
     ``d`` with the one for 0 cancels init and xorout and leaves ``T[d]``: the table is exactly
-    the library's, for whatever CRC the library implements.
+    the library's, for whatever such CRC the library implements (checked below at import).
     """
     zero = library_profile2_crc(b"\x00\x00", 0)
     return tuple(library_profile2_crc(b"\x00\x00", d) ^ zero for d in range(256))
@@ -79,12 +80,16 @@ def profile2_crc(data: bytes | bytearray, data_id: int) -> int:
     return t[r ^ data_id] ^ zero
 
 
-# Cheap self-check at import, so that a cantools whose CRC is not a plain 8-bit CRC fails loudly
-# here instead of putting wrong CRCs on the bus.
-for _probe in (b"\x00\x12\x34\x56", b"\xff\x01\x80\xfe\x7f\x00\xaa\x55"):
-    for _d in (0, 19, 255):
-        if profile2_crc(_probe, _d) != library_profile2_crc(_probe, _d):
-            raise ImportError("the CRC8 table does not reproduce cantools' profile 2 CRC")
+def _check_crc8_table() -> None:
+    """Cheap self-check at import: a cantools whose CRC is not such a plain 8-bit CRC fails
+    loudly here instead of putting wrong CRCs on the bus."""
+    for probe in (b"\x00\x12\x34\x56", b"\xff\x01\x80\xfe\x7f\x00\xaa\x55"):
+        for data_id in (0, 19, 255):
+            if profile2_crc(probe, data_id) != library_profile2_crc(probe, data_id):
+                raise ImportError("the CRC8 table does not reproduce cantools' profile 2 CRC")
+
+
+_check_crc8_table()
 
 
 # ---------------------------------------------------------------------------------------------
