@@ -6,27 +6,60 @@ eqs. 33-51 with the sigma points projected into a feasible box after drawing (eq
 propagation (eq. 39) and when redrawn from the a-priori estimate for the output prediction
 (eqs. 43-44); the covariance update uses ``P = P- - K P_y K^T`` (eq. 51 in the paper is a typo).
 
-The models are pure functions over the whole ``(2N+1, N)`` sigma array (one numpy expression per
-state, no Python loop over points), so one step costs about a fifth of filterpy's per-point
-loops; the class is only the stateful shell around them.
+The whole step is one compiled kernel (:func:`ukf_step`) of plain loops over the 13x6 sigma
+array: a hand-written 6x6 Cholesky (numba's ``np.linalg`` would need scipy), the projection as
+a clip, propagation through the shared process model ``abs_bench.kernels.observer_f_into``,
+and the 2x2 inverse of ``P_y`` written out. numpy's per-call overhead made the vectorised
+version cost ~80 µs per step for ~2 µs of arithmetic. :class:`ConstrainedUKF` is the thin
+stateful shell: it validates input, owns the arrays and turns kernel status codes into errors.
 The sigma-point convention is filterpy's ``JulierSigmaPoints(6, kappa=beta)`` (upper Cholesky
-factor of ``(N+beta)*P``, its rows as offsets), so the tests can compare the two filters.
+factor ``U`` of ``(N+beta)*P``, ``U^T U = (N+beta) P``, its rows as offsets), so the tests can
+compare the two filters.
 """
 
 from __future__ import annotations
 
 import math
+import time
 
 import numpy as np
+from numba import njit
 
+from abs_bench import kernels
 from abs_bench.errors import ConfigError, ObserverDivergedError
-from abs_bench.model import friction_coefficient, z_exact_step
+from abs_bench.kernels import N_MEAS, N_STATE, observer_f_into
 from abs_bench.params import ObserverParams
 
-N_STATE = 6
-"""Dimension N of the state (eq. 18)."""
 N_SIGMA = 2 * N_STATE + 1
 """Number of sigma points, 2N+1 (eq. 35)."""
+
+# packed filter configuration (one float64 array, built once per filter)
+C_NB = 0  # N + beta = eta^2 (eq. 36)
+C_W0 = 1  # weight of the centre point, beta/(N+beta) (eq. 42)
+C_WI = 2  # weight of the others, 1/(2(N+beta))
+C_Q = 3  # diagonal of Q, 6 values
+C_R = C_Q + N_STATE  # diagonal of R (incl. quantisation variance), 2 values
+C_LO = C_R + N_MEAS  # lower corner of the feasible box, 6 values
+C_HI = C_LO + N_STATE  # upper corner, 6 values
+C_DT = C_HI + N_STATE  # observer step [s]
+C_NSUB = C_DT + 1  # z sub-steps per observer step
+N_CFG = C_NSUB + 1
+
+# rows of the (W_ROWS, 6) workspace
+W_L = 0  # rows 0-5: lower Cholesky factor L of (N+beta)*P (U = L^T)
+W_P = N_STATE  # rows 6-11: the new covariance before it is accepted
+W_X = 2 * N_STATE  # row 12: the new state before it is accepted
+W_TMP = W_X + 1  # row 13: one sigma point while it is propagated
+W_AUX = W_TMP + 1  # row 14: diagnostics ([0] = det P_y of the last update)
+W_ROWS = W_AUX + 1
+
+# kernel status codes
+OK = 0
+PREDICT_NOT_PD = 1
+PREDICT_NON_FINITE = 2
+UPDATE_NOT_PD = 3
+UPDATE_PY_NOT_PD = 4
+UPDATE_NON_FINITE = 5
 
 
 def state_bounds(params: ObserverParams) -> tuple[np.ndarray, np.ndarray]:
@@ -44,60 +77,283 @@ def state_bounds(params: ObserverParams) -> tuple[np.ndarray, np.ndarray]:
     return lo, hi
 
 
-def project(sigmas: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
-    """Phi of eqs. 37/39/44: clip every sigma point onto the box, in place; returns ``sigmas``.
+def pack_config(params: ObserverParams, quantisation_var: tuple[float, float]) -> np.ndarray:
+    """The filter's constants as the float64 array the kernels take (layout ``C_*``)."""
+    cfg = np.empty(N_CFG)
+    nb = N_STATE + params.beta
+    cfg[C_NB] = nb
+    cfg[C_W0] = params.beta / nb
+    cfg[C_WI] = 0.5 / nb
+    cfg[C_Q : C_Q + N_STATE] = np.square(np.asarray(params.q_std, dtype=float))
+    cfg[C_R : C_R + N_MEAS] = np.square(np.asarray(params.r_std, dtype=float)) + np.asarray(
+        quantisation_var, dtype=float
+    )
+    lo, hi = state_bounds(params)
+    cfg[C_LO : C_LO + N_STATE] = lo
+    cfg[C_HI : C_HI + N_STATE] = hi
+    cfg[C_DT] = params.dt_s
+    cfg[C_NSUB] = params.z_substeps
+    return cfg
 
-    For a box the Euclidean projection is a per-component clip.
+
+# ---------------------------------------------------------------------------- kernels
+
+
+@njit(cache=True)
+def cholesky_lower(A: np.ndarray, scale: float, L: np.ndarray) -> bool:
+    """L with L L^T = scale*A for a 6x6 A (lower triangle read); False if not pos. definite.
+
+    The Cholesky-Banachiewicz order; the strict upper triangle of L is zeroed.
     """
-    np.maximum(sigmas, lo, out=sigmas)
-    np.minimum(sigmas, hi, out=sigmas)
-    return sigmas
+    n = A.shape[0]
+    for j in range(n):
+        s = scale * A[j, j]
+        for k in range(j):
+            s -= L[j, k] * L[j, k]
+        if not s > 0.0:  # also catches NaN
+            return False
+        d = math.sqrt(s)
+        L[j, j] = d
+        for i in range(j + 1, n):
+            t = scale * A[i, j]
+            for k in range(j):
+                t -= L[i, k] * L[j, k]
+            L[i, j] = t / d
+            L[j, i] = 0.0
+    return True
 
 
-def process_model(sigmas: np.ndarray, M_b: float, params: ObserverParams) -> np.ndarray:
-    """Discrete process model f (eq. 38) applied to every row of ``sigmas`` at once.
+@njit(cache=True)
+def project_row(s: np.ndarray, cfg: np.ndarray) -> None:
+    """Phi of eqs. 37/39/44 on one sigma point, in place: for a box the projection is a clip."""
+    for j in range(N_STATE):
+        v = s[j]
+        lo = cfg[C_LO + j]
+        hi = cfg[C_HI + j]
+        if v < lo:
+            v = lo
+        if v > hi:
+            v = hi
+        s[j] = v
 
-    ``z`` takes the exact exponential step of ``abs_bench.model`` (forward Euler is unstable
-    for ``k*dt > 2``, SPEC 1) over ``params.z_substeps`` sub-steps with ``v_r`` and ``omega``
-    frozen, and the friction coefficient uses the mean of ``z`` over the step. ``omega`` and
-    ``v_x`` take a forward-Euler step (eqs. 21-22 with cos(alpha) = 1: the ECU does not know
-    alpha). ``v_x'`` is propagated by its time derivative, eq. 24, so a constant inclination
-    stays inside that state instead of biasing the model (SPEC 3). theta and sigma0 are
-    constant (eqs. 16-17; their random walk is in Q).
+
+@njit(cache=True)
+def draw_sigma_points(
+    x: np.ndarray, P: np.ndarray, cfg: np.ndarray, L: np.ndarray, chi: np.ndarray
+) -> bool:
+    """Projected sigma points of (x, P) into chi (eqs. 35/43 with 37/44); False if P is not PD.
+
+    chi[0] = x, chi[1+i] = x + U[i], chi[7+i] = x - U[i] with U = L^T the upper factor of
+    (N+beta)*P, as filterpy's JulierSigmaPoints.
     """
-    vp = params.vehicle
-    dt = params.dt_s
-    n_sub = params.z_substeps
-    h = dt / n_sub
-    # one state per contiguous row: numpy is measurably faster on contiguous operands
-    omega, v_x, a, z0, theta, sigma0 = np.ascontiguousarray(sigmas.T)
-
-    v_r = vp.r_m * omega - v_x
-    z, z_mean = z_exact_step(z0, v_r, omega, theta, sigma0, vp, h)
-    if n_sub > 1:
-        z_sum = z_mean
-        for _ in range(n_sub - 1):
-            z, z_mean = z_exact_step(z, v_r, omega, theta, sigma0, vp, h)
-            z_sum = z_sum + z_mean
-        z_mean = z_sum / n_sub
-    mu = friction_coefficient(z_mean, sigma0)
-    # mu' = -sigma0*z' averaged over the step is -sigma0*(z - z0)/dt; the dt cancels below
-
-    out = np.empty((sigmas.shape[1], sigmas.shape[0]))
-    # eq. 21 with cos(alpha) = 1: omega' = (r*m*g*mu - M_b)/J
-    out[0] = omega + (dt * vp.r_m * vp.m_kg * vp.g_mps2 / vp.J_kgm2) * mu - dt * M_b / vp.J_kgm2
-    out[1] = v_x + dt * a
-    # eq. 24: v_x'' = -g*mu' - 2*C_w*v_x*v_x'
-    out[2] = a + vp.g_mps2 * (sigma0 * (z - z0)) - (2.0 * dt * vp.C_w_per_m) * (v_x * a)
-    out[3] = z
-    out[4] = theta
-    out[5] = sigma0
-    return out.T
+    if not cholesky_lower(P, cfg[C_NB], L):
+        return False
+    for j in range(N_STATE):
+        chi[0, j] = x[j]
+    for i in range(N_STATE):
+        for j in range(N_STATE):
+            u = L[j, i]  # U[i, j]
+            chi[1 + i, j] = x[j] + u
+            chi[1 + N_STATE + i, j] = x[j] - u
+    for i in range(N_SIGMA):
+        project_row(chi[i], cfg)
+    return True
 
 
-def measurement_model(sigmas: np.ndarray) -> np.ndarray:
-    """Output function g (eq. 45): ``y = [omega, v_x']`` for every row of ``sigmas``."""
-    return sigmas[:, 0:3:2]
+@njit(cache=True)
+def _all_finite(x: np.ndarray, P: np.ndarray) -> bool:
+    for i in range(N_STATE):
+        if not math.isfinite(x[i]):
+            return False
+        for j in range(N_STATE):
+            if not math.isfinite(P[i, j]):
+                return False
+    return True
+
+
+@njit(cache=True)
+def _accept(x: np.ndarray, P: np.ndarray, ws: np.ndarray) -> None:
+    for i in range(N_STATE):
+        x[i] = ws[W_X, i]
+        for j in range(N_STATE):
+            P[i, j] = ws[W_P + i, j]
+
+
+@njit(cache=True)
+def ukf_predict(
+    x: np.ndarray,
+    P: np.ndarray,
+    chi_f: np.ndarray,
+    ws: np.ndarray,
+    cfg: np.ndarray,
+    vp: np.ndarray,
+    M_b: float,
+) -> int:
+    """Time update, eqs. 35-42, in place on (x, P); chi_f gets the propagated points.
+
+    Draw and project, propagate through f and project again, then the weighted mean and
+    covariance plus Q. x and P change only if the result is finite; returns a status code.
+    """
+    L = ws[W_L : W_L + N_STATE]
+    if not draw_sigma_points(x, P, cfg, L, chi_f):
+        return PREDICT_NOT_PD
+    dt = cfg[C_DT]
+    n_sub = int(cfg[C_NSUB])
+    tmp = ws[W_TMP]
+    for i in range(N_SIGMA):
+        row = chi_f[i]
+        for j in range(N_STATE):
+            tmp[j] = row[j]
+        observer_f_into(tmp, M_b, vp, dt, n_sub, row)  # eq. 38
+        project_row(row, cfg)  # eq. 39
+    w0 = cfg[C_W0]
+    wi = cfg[C_WI]
+    xn = ws[W_X]
+    for j in range(N_STATE):  # eq. 40
+        s = w0 * chi_f[0, j]
+        for i in range(1, N_SIGMA):
+            s += wi * chi_f[i, j]
+        xn[j] = s
+    Pn = ws[W_P : W_P + N_STATE]
+    for a in range(N_STATE):  # eq. 41, upper triangle mirrored: exactly symmetric
+        for b in range(a, N_STATE):
+            s = w0 * (chi_f[0, a] - xn[a]) * (chi_f[0, b] - xn[b])
+            for i in range(1, N_SIGMA):
+                s += wi * (chi_f[i, a] - xn[a]) * (chi_f[i, b] - xn[b])
+            if a == b:
+                s += cfg[C_Q + a]
+            Pn[a, b] = s
+            Pn[b, a] = s
+    if not _all_finite(xn, Pn):
+        return PREDICT_NON_FINITE
+    _accept(x, P, ws)
+    return OK
+
+
+@njit(cache=True)
+def ukf_update(
+    x: np.ndarray,
+    P: np.ndarray,
+    chi: np.ndarray,
+    ws: np.ndarray,
+    cfg: np.ndarray,
+    y0: float,
+    y1: float,
+) -> int:
+    """Measurement update, eqs. 43-51, in place on (x, P); chi gets the redrawn points.
+
+    The output prediction redraws projected sigma points from the a-priori (x-, P-) (eqs.
+    43-44, not the propagated ones), then P_y, P_xy, K = P_xy P_y^-1 with the 2x2 inverse,
+    x = x- + K (y - y_hat) and P = P- - K P_y K^T. Returns a status code.
+    """
+    L = ws[W_L : W_L + N_STATE]
+    if not draw_sigma_points(x, P, cfg, L, chi):
+        return UPDATE_NOT_PD
+    w0 = cfg[C_W0]
+    wi = cfg[C_WI]
+    # eqs. 45-46: gamma_i = g(chi_i) = [omega, v_x'], y_hat their weighted mean
+    yh0 = w0 * chi[0, 0]
+    yh1 = w0 * chi[0, 2]
+    for i in range(1, N_SIGMA):
+        yh0 += wi * chi[i, 0]
+        yh1 += wi * chi[i, 2]
+    # eqs. 47-48: P_y and P_xy, with the deviations of the redrawn points from x-
+    p00 = cfg[C_R]
+    p01 = 0.0
+    p11 = cfg[C_R + 1]
+    xn = ws[W_X]
+    Pn = ws[W_P : W_P + N_STATE]
+    for a in range(N_STATE):  # P_xy parked in columns 0-1 of Pn
+        Pn[a, 0] = 0.0
+        Pn[a, 1] = 0.0
+    for i in range(N_SIGMA):
+        wt = w0 if i == 0 else wi
+        d0 = chi[i, 0] - yh0
+        d1 = chi[i, 2] - yh1
+        p00 += wt * d0 * d0
+        p01 += wt * d0 * d1
+        p11 += wt * d1 * d1
+        for a in range(N_STATE):
+            dx = wt * (chi[i, a] - x[a])
+            Pn[a, 0] += dx * d0
+            Pn[a, 1] += dx * d1
+    det = p00 * p11 - p01 * p01
+    ws[W_AUX, 0] = det
+    if not det > 0.0:
+        return UPDATE_PY_NOT_PD
+    i00 = p11 / det
+    i01 = -p01 / det
+    i11 = p00 / det
+    e0 = y0 - yh0
+    e1 = y1 - yh1
+    # K (eq. 49) in the scratch row pair: K[a] = P_xy[a] P_y^-1, then x (eq. 50)
+    K = ws[W_L : W_L + N_STATE]  # the factor L is no longer needed
+    for a in range(N_STATE):
+        k0 = Pn[a, 0] * i00 + Pn[a, 1] * i01
+        k1 = Pn[a, 0] * i01 + Pn[a, 1] * i11
+        K[a, 0] = k0
+        K[a, 1] = k1
+        xn[a] = x[a] + k0 * e0 + k1 * e1
+    # eq. 51 (corrected): P = P- - K P_y K^T, symmetric by construction
+    for a in range(N_STATE):
+        kp0 = K[a, 0] * p00 + K[a, 1] * p01
+        kp1 = K[a, 0] * p01 + K[a, 1] * p11
+        for b in range(a, N_STATE):
+            s = P[a, b] - (kp0 * K[b, 0] + kp1 * K[b, 1])
+            if b != a:
+                kq0 = K[b, 0] * p00 + K[b, 1] * p01
+                kq1 = K[b, 0] * p01 + K[b, 1] * p11
+                s = 0.5 * (s + P[b, a] - (kq0 * K[a, 0] + kq1 * K[a, 1]))
+            Pn[a, b] = s
+            Pn[b, a] = s
+    if not _all_finite(xn, Pn):
+        return UPDATE_NON_FINITE
+    _accept(x, P, ws)
+    return OK
+
+
+@njit(cache=True)
+def ukf_step(
+    x: np.ndarray,
+    P: np.ndarray,
+    chi_f: np.ndarray,
+    chi: np.ndarray,
+    ws: np.ndarray,
+    cfg: np.ndarray,
+    vp: np.ndarray,
+    M_b: float,
+    has_y: bool,
+    y0: float,
+    y1: float,
+) -> int:
+    """Predict, then update if a measurement came: one call per 1 ms cycle."""
+    status = ukf_predict(x, P, chi_f, ws, cfg, vp, M_b)
+    if status != OK or not has_y:
+        return status
+    return ukf_update(x, P, chi, ws, cfg, y0, y1)
+
+
+_MESSAGES = {
+    PREDICT_NOT_PD: "predict (eq. 35)",
+    PREDICT_NON_FINITE: "predict",
+    UPDATE_NOT_PD: "update (eq. 43)",
+    UPDATE_PY_NOT_PD: "update",
+    UPDATE_NON_FINITE: "update",
+}
+
+
+def warm_up() -> float:
+    """Compile or load from the cache the filter's kernels and the shared ones; the seconds.
+
+    The ECU calls this before it announces itself ready.
+    """
+    t0 = time.perf_counter()
+    kernels.warm_up()
+    ukf = ConstrainedUKF(ObserverParams())
+    ukf.reset(92.0, 0.0, 27.6)
+    ukf.step(0.0, (92.0, 0.0))
+    ukf.step(0.0, None)
+    return time.perf_counter() - t0
 
 
 class ConstrainedUKF:
@@ -110,6 +366,8 @@ class ConstrainedUKF:
     v_x >= 0, the projected points no longer match P-, and ``P- - K P_y K^T`` turns indefinite,
     which the next step reports as :class:`ObserverDivergedError`. A converged filter survives
     braking to standstill.
+
+    All arrays are allocated here once; a step only runs the kernel on them.
     """
 
     def __init__(
@@ -126,22 +384,14 @@ class ConstrainedUKF:
             # eq. 36: beta >= 0 keeps the weights non-negative and the covariance PSD
             raise ConfigError(f"ObserverParams.beta must be >= 0, got {params.beta!r}")
         self._params = params
-        self._nb = N_STATE + params.beta  # (eta)^2 = N + beta, eq. 36
-        w = np.full(N_SIGMA, 0.5 / self._nb)  # eq. 42
-        w[0] = params.beta / self._nb
-        self._w = w
-        self._wcol = w[:, np.newaxis]
-        self._Q = np.diag(np.square(np.asarray(params.q_std, dtype=float)))
-        self._R = np.diag(
-            np.square(np.asarray(params.r_std, dtype=float))
-            + np.asarray(quantisation_var, dtype=float)
-        )
+        self._cfg = pack_config(params, quantisation_var)
+        self._vp = kernels.pack_vehicle(params.vehicle)
         self._P0 = np.diag(np.square(np.asarray(params.p0_std, dtype=float)))
-        self._lo, self._hi = state_bounds(params)
         self._x = np.zeros(N_STATE)
         self._P = self._P0.copy()
         self._sigmas_propagated = np.zeros((N_SIGMA, N_STATE))
         self._sigmas_redrawn = np.zeros((N_SIGMA, N_STATE))
+        self._ws = np.zeros((W_ROWS, N_STATE))
         self._coasting = False
         self._k = 0
         self.reset(0.0, 0.0, 0.0)
@@ -162,22 +412,49 @@ class ConstrainedUKF:
             )
         p = self._params
         f = p.init_factor
-        self._x = np.array(
-            [f * omega_meas, f * v_x0_guess, f * a_meas, 0.0, p.theta0, p.sigma0_0_per_m]
-        )
-        self._P = self._P0.copy()
+        self._x[:] = (f * omega_meas, f * v_x0_guess, f * a_meas, 0.0, p.theta0, p.sigma0_0_per_m)
+        self._P[:] = self._P0
         self._coasting = False
         self._k = 0
 
     def step(self, M_b: float, y: tuple[float, float] | np.ndarray | None) -> np.ndarray:
         """One 1 ms cycle: predict with ``M_b``, then update with ``y`` if a measurement came.
 
-        ``y = None`` coasts on the prediction (a lost or rejected frame). Returns a copy of x.
+        ``y = None`` coasts on the prediction (a lost or rejected frame). Returns the filter's
+        own state array, not a copy: read it before the next step and do not write to it
+        (``x`` gives a copy).
         """
-        self.predict(M_b)
+        if not math.isfinite(M_b):
+            raise ConfigError(f"ConstrainedUKF.predict: brake torque M_b = {M_b!r} is not finite")
+        has_y = y is not None
+        y0 = y1 = 0.0
         if y is not None:
-            self.update(y)
-        return self._x.copy()
+            try:
+                y0, y1 = self._check_y(y)
+            except ConfigError:
+                self.predict(M_b)  # as predict-then-update: the filter stays at the prediction
+                raise
+        status = ukf_step(
+            self._x,
+            self._P,
+            self._sigmas_propagated,
+            self._sigmas_redrawn,
+            self._ws,
+            self._cfg,
+            self._vp,
+            float(M_b),
+            has_y,
+            y0,
+            y1,
+        )
+        if status != OK:
+            if status >= UPDATE_NOT_PD:  # the prediction went through
+                self._coasting = True
+                self._k += 1
+            self._raise(status)
+        self._coasting = not has_y
+        self._k += 1
+        return self._x
 
     # ------------------------------------------------------------------ the two UKF stages
 
@@ -185,16 +462,11 @@ class ConstrainedUKF:
         """Time update, eqs. 35-42: draw and project, propagate and project, mean and cov + Q."""
         if not math.isfinite(M_b):
             raise ConfigError(f"ConstrainedUKF.predict: brake torque M_b = {M_b!r} is not finite")
-        chi = self._draw("predict (eq. 35)")
-        chi_f = project(process_model(chi, float(M_b), self._params), self._lo, self._hi)
-        x = self._w @ chi_f  # eq. 40
-        d = chi_f - x
-        P = (d.T * self._w) @ d + self._Q  # eq. 41
-        P = 0.5 * (P + P.T)
-        self._check_finite(x, P, "predict")
-        self._x = x
-        self._P = P
-        self._sigmas_propagated = chi_f
+        status = ukf_predict(
+            self._x, self._P, self._sigmas_propagated, self._ws, self._cfg, self._vp, float(M_b)
+        )
+        if status != OK:
+            self._raise(status)
         self._coasting = True
         self._k += 1
 
@@ -203,66 +475,40 @@ class ConstrainedUKF:
 
         A malformed ``y`` raises ConfigError and leaves the filter at the prediction.
         """
-        yv = np.asarray(y, dtype=float)
-        if yv.shape != (2,) or not np.isfinite(yv).all():
-            raise ConfigError(
-                f"ConstrainedUKF.update: measurement y = {y!r} must be two finite values "
-                "[omega rad/s, v_x' m/s^2]"
-            )
-        x = self._x
-        chi = self._draw("update (eq. 43)")  # eqs. 43-44
-        gam = measurement_model(chi)  # eq. 45
-        y_hat = self._w @ gam  # eq. 46
-        dy = gam - y_hat
-        dyw = dy * self._wcol
-        Py = dy.T @ dyw + self._R  # eq. 47
-        Pxy = (chi - x).T @ dyw  # eq. 48
-        a, b, c, e = Py[0, 0], Py[0, 1], Py[1, 0], Py[1, 1]
-        det = a * e - b * c
-        if not det > 0.0:
-            raise ObserverDivergedError(
-                f"UKF update at step {self._k}: innovation covariance P_y is not positive "
-                f"definite (det = {det!r})"
-            )
-        Py_inv = np.array([[e, -b], [-c, a]]) / det
-        K = Pxy @ Py_inv  # eq. 49
-        x_new = x + K @ (yv - y_hat)  # eq. 50
-        P = self._P - K @ Py @ K.T  # eq. 51, corrected (SPEC 3)
-        P = 0.5 * (P + P.T)
-        self._check_finite(x_new, P, "update")
-        self._x = x_new
-        self._P = P
-        self._sigmas_redrawn = chi
+        y0, y1 = self._check_y(y)
+        status = ukf_update(self._x, self._P, self._sigmas_redrawn, self._ws, self._cfg, y0, y1)
+        if status != OK:
+            self._raise(status)
         self._coasting = False
 
     # ------------------------------------------------------------------ helpers
 
-    def _draw(self, stage: str) -> np.ndarray:
-        """Sigma points of (x, P) (eqs. 35/43), projected into the box (eqs. 37/44).
-
-        Rows of the upper Cholesky factor ``U`` of ``(N+beta)*P`` (``U^T U = (N+beta) P``) are
-        the offsets, as in filterpy's ``JulierSigmaPoints``.
-        """
+    @staticmethod
+    def _check_y(y: tuple[float, float] | np.ndarray) -> tuple[float, float]:
         try:
-            U = np.linalg.cholesky(self._nb * self._P).T
-        except np.linalg.LinAlgError as e:
-            raise ObserverDivergedError(
-                f"UKF {stage} at step {self._k}: covariance P is not positive definite "
-                "(Cholesky failed)"
-            ) from e
-        x = self._x
-        chi = np.empty((N_SIGMA, N_STATE))
-        chi[0] = x
-        np.add(x, U, out=chi[1 : N_STATE + 1])
-        np.subtract(x, U, out=chi[N_STATE + 1 :])
-        return project(chi, self._lo, self._hi)
-
-    def _check_finite(self, x: np.ndarray, P: np.ndarray, stage: str) -> None:
-        # one reduction: any NaN or inf in x or P makes the sum non-finite
-        if not math.isfinite(float(x.sum() + P.sum())):
-            raise ObserverDivergedError(
-                f"UKF {stage} at step {self._k}: state or covariance became non-finite (x = {x!r})"
+            y0, y1 = y
+            y0, y1 = float(y0), float(y1)
+        except (TypeError, ValueError):
+            y0 = y1 = math.nan
+        if not (math.isfinite(y0) and math.isfinite(y1)):
+            raise ConfigError(
+                f"ConstrainedUKF.update: measurement y = {y!r} must be two finite values "
+                "[omega rad/s, v_x' m/s^2]"
             )
+        return y0, y1
+
+    def _raise(self, status: int) -> None:
+        stage = f"UKF {_MESSAGES[status]} at step {self._k}"
+        if status in (PREDICT_NOT_PD, UPDATE_NOT_PD):
+            raise ObserverDivergedError(
+                f"{stage}: covariance P is not positive definite (Cholesky failed)"
+            ) from np.linalg.LinAlgError("Cholesky: a pivot of (N+beta)*P is not positive")
+        if status == UPDATE_PY_NOT_PD:
+            raise ObserverDivergedError(
+                f"{stage}: innovation covariance P_y is not positive definite "
+                f"(det = {float(self._ws[W_AUX, 0])!r})"
+            )
+        raise ObserverDivergedError(f"{stage}: state or covariance became non-finite")
 
     # ------------------------------------------------------------------ read-only views
 

@@ -18,11 +18,14 @@ import pytest
 from filterpy.kalman import JulierSigmaPoints, UnscentedKalmanFilter
 
 from abs_bench.errors import AbsBenchError, ConfigError, ObserverDivergedError
-from abs_bench.model import PlantState, Road, measured_accel, plant_step, slip, z_exact_step
-from abs_bench.params import ObserverParams, VehicleParams
+from abs_bench.kernels import pack_actuator, pack_vehicle, plant_cycle, vehicle_accel
+from abs_bench.model import PlantState, Road, slip, z_exact_step
+from abs_bench.params import ActuatorParams, ObserverParams, VehicleParams
 from ecu_app.ukf import ConstrainedUKF
 
 VP = VehicleParams()
+VP_PACKED = pack_vehicle(VP)
+AP_PACKED = pack_actuator(ActuatorParams())
 SIGMA0_PLANT = 110.0
 DT = 1e-3
 V0 = 27.78
@@ -44,6 +47,29 @@ def torque_profile(peak_Nm: float, mod: float = 0.0, f_hz: float = 8.0) -> Calla
     return torque_at
 
 
+def plant_step(s: PlantState, M: float, road: Road) -> PlantState:
+    """One 1 ms cycle of the plant kernel the emulator runs, with the torque M held."""
+    omega, v_x, z, _, _ = plant_cycle(
+        s.omega,
+        s.v_x,
+        s.z,
+        M,
+        M,
+        road.theta,
+        road.alpha_rad,
+        SIGMA0_PLANT,
+        VP_PACKED,
+        AP_PACKED,
+        DT,
+        10,
+    )
+    return PlantState(omega, v_x, z)
+
+
+def accel(s: PlantState, road: Road) -> float:
+    return vehicle_accel(s.z, s.v_x, road.alpha_rad, SIGMA0_PLANT, VP_PACKED, False)
+
+
 def simulate(
     theta: float, torque: Callable[[float], float], n_steps: int, seed: int, drop_every: int = 0
 ) -> tuple[tuple[float, float], list[float], list[Measurement], list[PlantState]]:
@@ -56,17 +82,17 @@ def simulate(
     s = PlantState(V0 / VP.r_m, V0, 0.0)
     first = (
         s.omega + NOISE_OMEGA * rng.standard_normal(),
-        measured_accel(s, road, SIGMA0_PLANT, VP) + NOISE_ACCEL * rng.standard_normal(),
+        accel(s, road) + NOISE_ACCEL * rng.standard_normal(),
     )
     Ms: list[float] = []
     ys: list[Measurement] = []
     truth: list[PlantState] = []
     for k in range(n_steps):
         M = torque(k * DT)
-        s = plant_step(s, M, road, SIGMA0_PLANT, VP, DT, 10)
+        s = plant_step(s, M, road)
         y = (
             s.omega + NOISE_OMEGA * rng.standard_normal(),
-            measured_accel(s, road, SIGMA0_PLANT, VP) + NOISE_ACCEL * rng.standard_normal(),
+            accel(s, road) + NOISE_ACCEL * rng.standard_normal(),
         )
         Ms.append(M)
         ys.append(None if drop_every and (k + 1) % drop_every == 0 else y)
@@ -143,7 +169,8 @@ def run_observer(
 ) -> tuple[ConstrainedUKF, np.ndarray]:
     ukf = ConstrainedUKF(op)
     ukf.reset(first[0], first[1], VP.r_m * first[0])
-    xs = np.array([ukf.step(M, y) for M, y in zip(Ms, ys, strict=True)])
+    # step returns the filter's own array (no per-step copy): copy what is kept
+    xs = np.array([ukf.step(M, y).copy() for M, y in zip(Ms, ys, strict=True)])
     return ukf, xs
 
 
@@ -293,7 +320,7 @@ def test_coasting_runs_prediction_only() -> None:
     expected.predict(Ms[50])
     P_before = ukf.P
     x_before = ukf.x
-    x = ukf.step(Ms[50], None)
+    x = ukf.step(Ms[50], None).copy()
     assert ukf.coasting
     np.testing.assert_array_equal(x, expected.x)
     np.testing.assert_array_equal(ukf.P, expected.P)
