@@ -111,12 +111,6 @@ def vehicle_accel(
     return a
 
 
-@njit(cache=True)
-def slip(omega: float, v_x: float, r: float, v_min: float) -> float:
-    """Wheel slip lambda = -v_r/v_x = (v_x - r*omega)/v_x, v_x floored at v_min to stay finite."""
-    return (v_x - r * omega) / max(v_x, v_min)
-
-
 # ---------------------------------------------------------------------------- plant
 
 
@@ -264,5 +258,4 @@ def warm_up() -> float:
     observer_g_into(out, y)
     observer_g(out)
     vehicle_accel(0.0, 27.0, 0.0, 110.0, vp, False)
-    slip(90.0, 27.0, 0.3, 0.1)
     return time.perf_counter() - t0

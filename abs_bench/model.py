@@ -1,15 +1,16 @@
-"""Pure dynamics of the quarter car with lumped LuGre tyre (SPEC section 1).
+"""Pure dynamics of the quarter car with lumped LuGre tyre (SPEC section 1), for analysis.
 
-Every function is a pure, numpy-broadcastable function of states, inputs and parameters, so the
-plant (scalars) and the observer (a whole set of sigma points at once) share one implementation.
-The integrator is separate from the derivatives: ``z`` is stiff, so it gets an exact exponential
-step for frozen ``v_r`` and ``omega`` instead of forward Euler (which is unstable for
-``k*dt > 2``; ``k*dt`` reaches ~17 at 1 ms for a locked wheel on ice).
+Every function is a pure, numpy-broadcastable function of states, inputs and parameters: the
+continuous-time pieces (Stribeck curve, z decay rate, steady-state mu, ...) that analysis and
+tests evaluate on whole grids. No hot path goes through them: the discrete dynamics the plant
+and the observer run every cycle are the compiled kernels of ``abs_bench.kernels``, tested
+against these. The integrator is separate from the derivatives: ``z`` is stiff, so it gets an
+exact exponential step for frozen ``v_r`` and ``omega`` instead of forward Euler (which is
+unstable for ``k*dt > 2``; ``k*dt`` reaches ~17 at 1 ms for a locked wheel on ice).
 """
 
 from __future__ import annotations
 
-import math
 from typing import NamedTuple, TypeVar
 
 import numpy as np
@@ -92,9 +93,13 @@ def vehicle_accel(mu: F, v_x: F, alpha_rad: float, vp: VehicleParams) -> F:
 
 
 def slip(omega: F, v_x: F, vp: VehicleParams, v_min: float = 0.1) -> F:
-    """Wheel slip lambda = -v_r/v_x (0 rolling, 1 locked); v_x floored to stay finite."""
-    v = np.maximum(v_x, v_min)
-    return -(vp.r_m * omega - v_x) / v
+    """Wheel slip lambda = -v_r/v_x (0 rolling, 1 locked); v_x floored to stay finite.
+
+    The one definition of slip for the plant's truth, the ECU and the analysis. Floats take a
+    numpy-free branch: both nodes call this every cycle.
+    """
+    v = np.maximum(v_x, v_min) if isinstance(v_x, np.ndarray) else max(v_x, v_min)
+    return (v_x - vp.r_m * omega) / v
 
 
 def steady_state_mu(lam: F, v_x: F, theta: F, sigma0: F, vp: VehicleParams) -> F:
@@ -103,80 +108,6 @@ def steady_state_mu(lam: F, v_x: F, theta: F, sigma0: F, vp: VehicleParams) -> F
     omega = (v_x + v_r) / vp.r_m
     k = z_decay_rate(v_r, omega, theta, sigma0, vp)
     return -sigma0 * v_r / k
-
-
-def plant_substep(
-    s: PlantState, M_b: float, road: Road, sigma0: float, vp: VehicleParams, h: float
-) -> PlantState:
-    """Advance the plant by one sub-step h [s] with brake torque M_b [Nm] held.
-
-    Same math as ``z_exact_step``/``wheel_accel``/``vehicle_accel`` but written with ``math``
-    on floats: numpy's per-call overhead made the vectorised path 40x slower for one wheel.
-    A test keeps the two paths equal.
-    """
-    r = vp.r_m
-    omega, v_x, z = s
-    v_r = r * omega - v_x
-    k = (
-        sigma0
-        * road.theta
-        * abs(v_r)
-        / (vp.mu_c + (vp.mu_s - vp.mu_c) / (1.0 + (v_r / vp.v_s_mps) ** 2))
-        + vp.kappa_per_m * r * omega
-    )
-    kh = k * h
-    if kh < 1e-6:
-        p1 = h * (1.0 - 0.5 * kh)
-        mean_v = 0.5 * h * (1.0 - kh / 3.0)
-    else:
-        p1 = -math.expm1(-kh) / k
-        mean_v = (h - p1) / (k * h)
-    z_end = z * (1.0 - k * p1) + v_r * p1
-    mu = -sigma0 * (z * p1 / h + v_r * mean_v)
-    g = vp.g_mps2
-    cos_a = math.cos(road.alpha_rad)
-    omega += h * (r * vp.m_kg * g * cos_a * mu - M_b) / vp.J_kgm2
-    v_x += h * (-g * cos_a * mu - g * math.sin(road.alpha_rad) - vp.C_w_per_m * v_x * v_x)
-    # brake torque is a friction torque: it can stop the wheel but never spin it backwards
-    return PlantState(max(omega, 0.0), max(v_x, 0.0), z_end)
-
-
-def plant_step(
-    s: PlantState,
-    M_b: float,
-    road: Road,
-    sigma0: float,
-    vp: VehicleParams,
-    dt: float,
-    n_sub: int,
-) -> PlantState:
-    """Advance by one bus cycle dt with n_sub exact-z sub-steps (about 0.1 ms each)."""
-    h = dt / n_sub
-    for _ in range(n_sub):
-        s = plant_substep(s, M_b, road, sigma0, vp, h)
-    return s
-
-
-def measured_accel(
-    s: PlantState, road: Road, sigma0: float, vp: VehicleParams, specific_force: bool = False
-) -> float:
-    """Longitudinal acceleration as the sensor sees it.
-
-    The paper measures the kinematic v_x'. A real accelerometer measures specific force, which
-    also contains g*sin(alpha); ``specific_force=True`` models that.
-    """
-    mu = friction_coefficient(s.z, sigma0)
-    a = float(vehicle_accel(mu, s.v_x, road.alpha_rad, vp))
-    if specific_force:
-        a += vp.g_mps2 * float(np.sin(road.alpha_rad))
-    return a
-
-
-def actuator_step(M_applied: float, M_request: float, ap: ActuatorParams, h: float) -> float:
-    """Applied torque after h [s]: magnitude limit, then rate limit (eqs. 7-8)."""
-    target = min(max(M_request, 0.0), ap.M_b_max_Nm)
-    delta = min(max(target - M_applied, -ap.dM_dec_Nmps * h), ap.dM_inc_Nmps * h)
-    return M_applied + delta
 
 
 def driver_demand(t_s: float, ap: ActuatorParams) -> float:

@@ -6,18 +6,12 @@ in lockstep or in real time, so both modes run exactly the same physics.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
-from abs_bench.model import (
-    PlantState,
-    Road,
-    actuator_step,
-    driver_demand,
-    measured_accel,
-    plant_substep,
-)
+from abs_bench.kernels import pack_actuator, pack_vehicle, plant_cycle, vehicle_accel
+from abs_bench.model import PlantState, Road, driver_demand, slip
 from abs_bench.params import ActuatorParams, VehicleParams
 from abs_bench.scenario import Scenario
 
@@ -41,8 +35,9 @@ TRUTH_COLUMNS = (
 )
 
 
-@dataclass(frozen=True)
-class Measurement:
+class Measurement(NamedTuple):
+    """One sample of the two sensors, before the frame encoding quantises it."""
+
     omega_radps: float
     a_mps2: float
 
@@ -63,6 +58,8 @@ class PlantCore:
         self.ap = actuator or ActuatorParams()
         self.dt = dt_s
         self.substeps = substeps
+        self._vp = pack_vehicle(self.vp)  # packed once for the kernels
+        self._ap = pack_actuator(self.ap)
         self.rng = np.random.default_rng(scenario.seed)
         self.k = 0
         self.state = PlantState(scenario.v0_mps / self.vp.r_m, scenario.v0_mps, 0.0)
@@ -83,25 +80,21 @@ class PlantCore:
         """Stopped (v_x below the stop speed) or out of time."""
         return self.state.v_x < self.scn.stop_speed_mps or self.t_s >= self.scn.duration_s - 1e-12
 
-    @property
-    def stopped(self) -> bool:
-        return self.state.v_x < self.scn.stop_speed_mps
-
     def true_accel(self) -> float:
-        return measured_accel(self.state, self.road, self.scn.sigma0, self.vp)
+        """The kinematic v_x' (eq. 6) at the current instant."""
+        s = self.state
+        return vehicle_accel(s.z, s.v_x, self.scn.alpha_rad, self.scn.sigma0, self._vp, False)
 
     def sense(self) -> Measurement:
         """Sensor values at the current instant, with seeded white noise (SPEC 2).
 
         Quantisation happens where a real sensor's does: in the frame encoding (the DBC scale).
         """
-        a = measured_accel(
-            self.state, self.road, self.scn.sigma0, self.vp, self.scn.accel_specific_force
-        )
-        n_w, n_a = self.rng.standard_normal(2)
+        s, scn = self.state, self.scn
+        a = vehicle_accel(s.z, s.v_x, scn.alpha_rad, scn.sigma0, self._vp, scn.accel_specific_force)
+        n_w, n_a = self.rng.standard_normal(2).tolist()
         self.last_meas = Measurement(
-            self.state.omega + self.scn.omega_noise_std * float(n_w),
-            a + self.scn.accel_noise_std * float(n_a),
+            s.omega + scn.omega_noise_std * n_w, a + scn.accel_noise_std * n_a
         )
         return self.last_meas
 
@@ -110,33 +103,41 @@ class PlantCore:
         return driver_demand(self.t_s + self.dt, self.ap)
 
     def advance(self, torque_request: float) -> None:
-        """Apply a torque request over one cycle, through the actuator's limits."""
-        h = self.dt / self.substeps
-        road = self.road
-        s = self.state
-        v0 = s.v_x
-        M = self.torque
-        for _ in range(self.substeps):
-            M = actuator_step(M, torque_request, self.ap, h)
-            s = plant_substep(s, M, road, self.scn.sigma0, self.vp, h)
-        self.distance += 0.5 * (v0 + s.v_x) * self.dt
-        self.state = s
-        self.torque = M
+        """Apply a torque request over one cycle, through the actuator's limits.
+
+        One call of the compiled ``plant_cycle`` kernel: actuator and exact-z sub-steps.
+        """
+        s, scn = self.state, self.scn
+        omega, v_x, z, self.torque, dist = plant_cycle(
+            s.omega,
+            s.v_x,
+            s.z,
+            self.torque,
+            torque_request,
+            scn.theta_at(self.k * self.dt),
+            scn.alpha_rad,
+            scn.sigma0,
+            self._vp,
+            self._ap,
+            self.dt,
+            self.substeps,
+        )
+        self.state = PlantState(omega, v_x, z)
+        self.distance += dist
         self.k += 1
 
     def truth_row(self, torque_cmd: float, torque_driver: float, source: str) -> tuple:
         """The truth columns (``TRUTH_COLUMNS``) at the current instant."""
         s = self.state
-        mu = -self.scn.sigma0 * s.z
-        lam = (s.v_x - self.vp.r_m * s.omega) / max(s.v_x, 0.1)
+        t = self.k * self.dt
         return (
-            self.t_s,
+            t,
             s.omega,
             s.v_x,
             s.z,
-            mu,
-            lam,
-            self.road.theta,
+            -self.scn.sigma0 * s.z,  # mu, eq. 3
+            slip(s.omega, s.v_x, self.vp),
+            self.scn.theta_at(t),
             self.scn.sigma0,
             self.true_accel(),
             self.distance,

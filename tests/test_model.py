@@ -1,4 +1,4 @@
-"""The plant model against a stiff reference solver, and its two code paths against each other."""
+"""The plant kernel the emulator runs against a stiff reference solver and the numpy model."""
 
 import math
 
@@ -6,13 +6,10 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
+from abs_bench.kernels import actuator_step, pack_actuator, pack_vehicle, plant_cycle
 from abs_bench.model import (
-    PlantState,
-    Road,
-    actuator_step,
     driver_demand,
     friction_coefficient,
-    plant_step,
     steady_state_mu,
     vehicle_accel,
     wheel_accel,
@@ -22,7 +19,16 @@ from abs_bench.model import (
 from abs_bench.params import ActuatorParams, ControllerParams, VehicleParams
 
 VP = VehicleParams()
+VPK = pack_vehicle(VP)
+APK = pack_actuator(ActuatorParams())
 SIGMA0 = 110.0
+
+
+def held(s, M, theta, alpha, dt, n_sub):
+    """One plant_cycle with the torque held at M (applied = requested, the actuator idle)."""
+    omega, v_x, z, M_out, _ = plant_cycle(*s, M, M, theta, alpha, SIGMA0, VPK, APK, dt, n_sub)
+    assert M_out == M
+    return omega, v_x, z
 
 
 def _rhs(t, x, torque, theta, alpha):
@@ -50,9 +56,9 @@ def test_plant_matches_radau(theta, level, alpha):
         t = k * dt
         return min(t * 15000.0, level) * (1 + 0.1 * math.sin(2 * math.pi * 5 * t))
 
-    s = PlantState(27.78 / VP.r_m, 27.78, 0.0)
+    s = (27.78 / VP.r_m, 27.78, 0.0)
     for k in range(int(T / dt)):
-        s = plant_step(s, torque_at_cycle(k), Road(theta, alpha), SIGMA0, VP, dt, n_sub)
+        s = held(s, torque_at_cycle(k), theta, alpha, dt, n_sub)
 
     def piecewise(t):
         return torque_at_cycle(int(math.floor(t / dt + 1e-9)))
@@ -68,10 +74,11 @@ def test_plant_matches_radau(theta, level, alpha):
         max_step=5e-4,
     )
     omega_ref, v_ref, z_ref = sol.y[:, -1]
-    assert abs(s.v_x - v_ref) < 5e-5
-    assert abs(VP.r_m * (s.omega - omega_ref)) < 5e-4
-    assert abs(s.z - z_ref) < 1e-6
-    slip = 1 - VP.r_m * s.omega / s.v_x
+    omega, v_x, z = s
+    assert abs(v_x - v_ref) < 5e-5
+    assert abs(VP.r_m * (omega - omega_ref)) < 5e-4
+    assert abs(z - z_ref) < 1e-6
+    slip = 1 - VP.r_m * omega / v_x
     assert 0.01 < slip < 0.3, "the test must exercise the tyre, not a locked wheel"
 
 
@@ -90,15 +97,15 @@ def test_euler_would_blow_up_where_exact_step_is_stable():
     assert abs(euler) > 1e3 * abs(z_ss)
 
 
-def test_scalar_and_vectorised_paths_agree():
-    """plant_substep is hand-inlined for speed; it must equal the shared numpy functions."""
+def test_plant_kernel_equals_the_numpy_model():
+    """One kernel sub-step equals the numpy model functions (exact z step, eqs. 3, 5, 6)."""
     rng = np.random.default_rng(0)
     for _ in range(50):
         omega = rng.uniform(0, 90)
         v_x = rng.uniform(1, 30)
         z = rng.uniform(-0.01, 0.0)
         theta, M, h = rng.uniform(0.5, 5), rng.uniform(0, 3000), 1e-4
-        s = plant_step(PlantState(omega, v_x, z), M, Road(theta, 0.1), SIGMA0, VP, h, 1)
+        s_omega, s_v_x, s_z = held((omega, v_x, z), M, theta, 0.1, h, 1)
         v_r = VP.r_m * omega - v_x
         z_end, z_mean = z_exact_step(
             np.array([z]), np.array([v_r]), np.array([omega]), theta, SIGMA0, VP, h
@@ -106,25 +113,25 @@ def test_scalar_and_vectorised_paths_agree():
         mu = friction_coefficient(z_mean, SIGMA0)
         om = omega + h * wheel_accel(mu, M, 0.1, VP)
         vx = v_x + h * vehicle_accel(mu, v_x, 0.1, VP)
-        assert s.z == pytest.approx(float(z_end[0]), rel=1e-12, abs=1e-15)
-        assert s.omega == pytest.approx(max(float(om[0]), 0.0), rel=1e-12, abs=1e-12)
-        assert s.v_x == pytest.approx(float(vx[0]), rel=1e-12)
+        assert s_z == pytest.approx(float(z_end[0]), rel=1e-12, abs=1e-15)
+        assert s_omega == pytest.approx(max(float(om[0]), 0.0), rel=1e-12, abs=1e-12)
+        assert s_v_x == pytest.approx(float(vx[0]), rel=1e-12)
 
 
 def test_wheel_never_spins_backwards():
-    s = PlantState(1.0, 10.0, 0.0)
+    s = (1.0, 10.0, 0.0)
     for _ in range(100):
-        s = plant_step(s, 3000.0, Road(4.0), SIGMA0, VP, 1e-3, 10)
-    assert s.omega == 0.0
-    assert s.v_x < 10.0
+        s = held(s, 3000.0, 4.0, 0.0, 1e-3, 10)
+    assert s[0] == 0.0
+    assert s[1] < 10.0
 
 
 def test_actuator_limits_and_driver_ramp():
     ap = ActuatorParams()
-    assert actuator_step(0.0, 5000.0, ap, 1e-3) == pytest.approx(15.0)
-    assert actuator_step(2995.0, 5000.0, ap, 1e-3) == pytest.approx(3000.0)
-    assert actuator_step(100.0, -50.0, ap, 1e-3) == pytest.approx(85.0)
-    assert actuator_step(10.0, -50.0, ap, 1e-3) == 0.0
+    assert actuator_step(0.0, 5000.0, APK, 1e-3) == pytest.approx(15.0)
+    assert actuator_step(2995.0, 5000.0, APK, 1e-3) == pytest.approx(3000.0)
+    assert actuator_step(100.0, -50.0, APK, 1e-3) == pytest.approx(85.0)
+    assert actuator_step(10.0, -50.0, APK, 1e-3) == 0.0
     assert driver_demand(0.1, ap) == pytest.approx(1500.0)
     assert driver_demand(1.0, ap) == ap.M_b_max_Nm
 
