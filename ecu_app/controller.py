@@ -1,25 +1,38 @@
 """Wheel-slip control (SPEC section 4): reference slip map, PI with anti-windup, activation.
 
-Pure logic on floats; the ECU runner feeds it the observer's estimates and its clock.
+Pure logic on Python floats, no numpy: it runs once per 1 ms cycle, where a numpy call on a
+scalar costs more than the whole controller. The ECU runner feeds it the observer's estimates
+and its clock.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from bisect import bisect_right
+from typing import NamedTuple
 
-import numpy as np
-
-from abs_bench.model import driver_demand
+from abs_bench.model import driver_demand, slip
 from abs_bench.params import ActuatorParams, ControllerParams, VehicleParams
 
 
 def reference_slip(theta_hat: float, cp: ControllerParams) -> float:
-    """lambda_d = f(theta_hat): the slip at the peak of the steady-state mu curve at 15 m/s."""
-    return float(np.interp(theta_hat, cp.slip_map_theta, cp.slip_map_lambda))
+    """lambda_d = f(theta_hat): the slip at the peak of the steady-state mu curve at 15 m/s.
+
+    Piecewise linear in the map, held constant beyond its ends (as ``np.interp``).
+    """
+    xs, ys = cp.slip_map_theta, cp.slip_map_lambda
+    if theta_hat <= xs[0]:
+        return float(ys[0])
+    if theta_hat >= xs[-1]:
+        return float(ys[-1])
+    i = bisect_right(xs, theta_hat)  # xs[i-1] <= theta_hat < xs[i]; NaN falls through to NaN
+    i = min(max(i, 1), len(xs) - 1)
+    x0, y0 = xs[i - 1], ys[i - 1]
+    return float((ys[i] - y0) / (xs[i] - x0) * (theta_hat - x0) + y0)
 
 
-@dataclass(frozen=True)
-class ControlOutput:
+class ControlOutput(NamedTuple):
+    """One control cycle's result (a NamedTuple: built every cycle, a dataclass costs 4x)."""
+
     torque_Nm: float
     abs_active: bool
     lambda_d: float
@@ -65,9 +78,9 @@ class SlipController:
         ``allow_abs=False`` (data invalid or timed out, or the `locked` strategy) leaves ABS
         control and passes the driver's demand through, rate-limited like the actuator.
         """
-        cp, vp, dt = self.cp, self.vp, self.cp.dt_s
-        lam = float(1.0 - vp.r_m * omega / max(v_x_hat, 0.1))
-        omega_d = v_x_hat * (1.0 - lambda_d) / vp.r_m
+        cp, dt = self.cp, self.cp.dt_s
+        lam = slip(omega, v_x_hat, self.vp)
+        omega_d = v_x_hat * (1.0 - lambda_d) / self.vp.r_m
         if self.active and (v_x_hat < cp.handback_speed_mps or not allow_abs):
             self.active = False
             self.finished = v_x_hat < cp.handback_speed_mps

@@ -10,14 +10,14 @@ from __future__ import annotations
 
 import enum
 import math
-from dataclasses import dataclass
-
-import numpy as np
+from typing import NamedTuple
 
 from abs_bench.dbc import STRATEGIES
 from abs_bench.errors import ConfigError, ObserverDivergedError
+from abs_bench.model import slip
 from abs_bench.params import ControllerParams, ObserverParams
 
+from . import ukf as ukf_mod
 from .controller import SlipController, reference_slip
 from .ukf import ConstrainedUKF
 
@@ -35,9 +35,11 @@ class EcuState(enum.IntEnum):
     ERROR = 7
 
 
-@dataclass(frozen=True)
-class CycleInput:
-    """What one ECU cycle gets from the bus; None where a value is missing or invalid."""
+class CycleInput(NamedTuple):
+    """What one ECU cycle gets from the bus; None where a value is missing or invalid.
+
+    In- and output are NamedTuples: built every cycle, where a frozen dataclass costs 4x.
+    """
 
     omega_meas: float | None
     a_meas: float | None
@@ -45,8 +47,9 @@ class CycleInput:
     true_theta: float | None = None
 
 
-@dataclass(frozen=True)
-class CycleOutput:
+class CycleOutput(NamedTuple):
+    """What one ECU cycle decided and estimated (the frames' content)."""
+
     torque_Nm: float
     abs_active: bool
     status: EcuState
@@ -82,6 +85,11 @@ class EcuCore:
         self.torque_lsb = torque_lsb
         self.start()
 
+    @staticmethod
+    def warm_up() -> float:
+        """Compile or load every kernel the cycle runs; the seconds. Call before going ready."""
+        return ukf_mod.warm_up()
+
     def start(self) -> None:
         self.k = 0
         self.started = False
@@ -90,33 +98,38 @@ class EcuCore:
         self.v_ref = 0.0
         self.omega_filt = 0.0
         self.last_omega = 0.0
-        self.last_a = 0.0
 
     @property
     def t_s(self) -> float:
         return self.k * self.op.dt_s
 
     def cycle(self, inp: CycleInput, allow_abs: bool = True) -> CycleOutput:
-        """One cycle: observer predict/update with last cycle's torque, then control."""
+        """One cycle: observer predict/update with last cycle's torque, then control.
+
+        Plain float arithmetic except the one observer kernel call: this runs every 1 ms.
+        """
         vp = self.op.vehicle
-        y = None
-        if inp.omega_meas is not None and inp.a_meas is not None:
-            y = (inp.omega_meas, inp.a_meas)
-            self.last_omega, self.last_a = y
+        dt = self.op.dt_s
+        omega_meas, a_meas = inp.omega_meas, inp.a_meas
+        y = None if omega_meas is None or a_meas is None else (omega_meas, a_meas)
         if not self.started:
-            if y is None:
+            if omega_meas is None or a_meas is None:
                 raise ConfigError("the first ECU cycle needs both sensor values")
             # rolling freely at the start, so r*omega is the best speed guess there is
-            self.ukf.reset(y[0], y[1], vp.r_m * y[0])
+            self.ukf.reset(omega_meas, a_meas, vp.r_m * omega_meas)
             self.started = True
-            self.v_ref = vp.r_m * y[0]
-            self.omega_filt = y[0]
+            self.last_omega = omega_meas
+            self.v_ref = vp.r_m * omega_meas
+            self.omega_filt = omega_meas
+            x = self.ukf.x.tolist()
             coasting = False
         else:
-            self.ukf.step(self.last_torque, y)
+            if y is not None:
+                self.last_omega = y[0]
+            # step returns the filter's own array; tolist() reads it into floats at once
+            x = self.ukf.step(self.last_torque, y).tolist()
             coasting = y is None
-        x = self.ukf.x
-        omega_hat, v_hat, a_hat, z_hat, theta_hat, sigma0_hat = (float(v) for v in x)
+        omega_hat, v_hat, a_hat, z_hat, theta_hat, sigma0_hat = x
 
         lambda_d = reference_slip(theta_hat, self.cp)
         v_ctrl, omega_ctrl = v_hat, omega_hat
@@ -127,15 +140,13 @@ class EcuCore:
             lambda_d = reference_slip(inp.true_theta, self.cp)
         elif self.strategy == "vref":
             # classic production reference speed: r*omega filtered, decay bounded by a_lim
-            a = self.op.dt_s / (self.cp.vref_filter_tau_s + self.op.dt_s)
+            a = dt / (self.cp.vref_filter_tau_s + dt)
             self.omega_filt += a * (self.last_omega - self.omega_filt)
-            self.v_ref = max(
-                vp.r_m * self.omega_filt, self.v_ref - self.cp.vref_a_lim_mps2 * self.op.dt_s
-            )
+            self.v_ref = max(vp.r_m * self.omega_filt, self.v_ref - self.cp.vref_a_lim_mps2 * dt)
             v_ctrl, omega_ctrl = self.v_ref, self.omega_filt
             lambda_d = self.cp.vref_lambda_d
         out = self.ctrl.step(
-            self.t_s,
+            self.k * dt,
             omega_ctrl,
             v_ctrl,
             lambda_d,
@@ -150,8 +161,9 @@ class EcuCore:
         else:
             status = EcuState.DRIVER_BRAKE
         self.k += 1
-        slip_hat = 1.0 - vp.r_m * omega_hat / max(v_hat, 0.1)
-        if not all(math.isfinite(v) for v in (v_hat, theta_hat, self.last_torque)):
+        if not (
+            math.isfinite(v_hat) and math.isfinite(theta_hat) and math.isfinite(self.last_torque)
+        ):
             raise ObserverDivergedError(f"non-finite estimate at ECU cycle {self.k}")
         return CycleOutput(
             self.last_torque,
@@ -160,7 +172,7 @@ class EcuCore:
             v_hat,
             theta_hat,
             sigma0_hat,
-            float(np.clip(slip_hat, 0.0, 1.0)),
+            min(max(slip(omega_hat, v_hat, vp), 0.0), 1.0),
             lambda_d,
             coasting,
             omega_hat,

@@ -85,3 +85,23 @@ def test_reference_slip_map_interpolates():
     assert reference_slip(4.0, cp) == pytest.approx(0.113)
     assert reference_slip(3.0, cp) == pytest.approx((0.148 + 0.113) / 2)
     assert reference_slip(10.0, cp) == pytest.approx(0.104)
+
+
+def test_reference_slip_equals_numpy_interp() -> None:
+    """The hand-written interpolation (no numpy in the hot path) is np.interp, bit for bit."""
+    import numpy as np
+
+    cp = ControllerParams()
+    thetas = [*np.linspace(0.0, 6.0, 601).tolist(), *cp.slip_map_theta]
+    for th in thetas:
+        assert reference_slip(th, cp) == float(np.interp(th, cp.slip_map_theta, cp.slip_map_lambda))
+    assert np.isnan(reference_slip(float("nan"), cp))
+
+
+def test_slip_is_the_model_definition() -> None:
+    """The controller's slip is abs_bench.model.slip, the one definition the plant uses too."""
+    from abs_bench.model import slip
+
+    out = make().step(0.0, omega=80.0, v_x_hat=27.78, lambda_d=0.2)
+    assert out.slip == slip(80.0, 27.78, VP)
+    assert slip(0.0, 0.05, VP) == 0.5  # v_x floored at 0.1 m/s
