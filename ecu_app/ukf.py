@@ -352,7 +352,8 @@ def warm_up() -> float:
     ukf = ConstrainedUKF(ObserverParams())
     ukf.reset(92.0, 0.0, 27.6)
     ukf.step(0.0, (92.0, 0.0))
-    ukf.step(0.0, None)
+    ukf.predict(0.0)
+    ukf.update((92.0, 0.0))
     return time.perf_counter() - t0
 
 
