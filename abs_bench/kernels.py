@@ -255,6 +255,7 @@ def warm_up() -> float:
     x = np.array([90.0, 27.0, 0.0, 0.0, 1.0, 110.0])
     y = np.empty(N_MEAS)
     out = observer_f(x, 100.0, vp, 1e-3, 1)
+    observer_f_into(x, 100.0, vp, 1e-3, 1, out)
     observer_g_into(out, y)
     observer_g(out)
     vehicle_accel(0.0, 27.0, 0.0, 110.0, vp, False)
