@@ -3,8 +3,9 @@
 The reference is filterpy's UnscentedKalmanFilter driven through the same constrained algorithm
 (projection in fx for eqs. 37/39, ``sigmas_f`` reassigned from the redrawn, projected a-priori
 points before ``update`` for eqs. 43/44) with an independent scalar process model, so both the
-filter algebra and the vectorisation are checked. The estimation-quality tests run the observer
-on the true plant (10 sub-steps per 1 ms) with a road it does not know.
+filter algebra of the compiled kernel (hand-written Cholesky, 2x2 inverse) and its process model
+are checked. The estimation-quality tests run the observer on the plant kernel the emulator
+runs (10 sub-steps per 1 ms) with a road it does not know.
 """
 
 from __future__ import annotations
