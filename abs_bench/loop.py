@@ -1,0 +1,309 @@
+"""The closed loop in one process: plant and ECU sessions joined by queues instead of a bus.
+
+Every frame is encoded, E2E-protected, supervised and decoded by the real codec, exactly as in
+``abs-bench sil --mode lockstep``; only the sockets are gone. The delivery order is the one a
+lockstep bus run has: the plant sends a cycle's sensor frames (and its keepalive), the ECU
+answers each frame as it arrives, and the plant reads its inbox until the command answering
+the cycle is in; frames behind that answer wait in the inbox for the next cycle, as they wait in
+a socket. Faults are applied at each side's send edge on its manoeuvre time, as ``Port`` does.
+Time is simulated (the plant's cycle count), so a run is a pure function of scenario, strategy
+and faults, and the metrics equal the bus run's.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections import deque
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import can
+
+from abs_bench import __version__, dbc, rundir
+from abs_bench import faults as faults_mod
+from abs_bench.codec import Codec
+from abs_bench.errors import ConfigError
+from abs_bench.faults import FaultInjector
+from abs_bench.protocol import BenchState, EcuStatusState
+from abs_bench.scenario import Scenario
+from abs_bench.supervision import DEFAULT_TIMEOUT_FACTOR
+from abs_bench.timing import BusLoadMeter, bus_load_report
+from abs_bench.trace import TraceRecorder
+from ecu_app.session import EcuSession
+from plant_emulator.session import PlantSession
+
+INTERFACE = "inprocess"
+BITRATE = 500_000  # the bench default; only the bus-load report uses it
+
+
+@dataclass(frozen=True)
+class LoopOptions:
+    """What one in-process run needs beyond the scenario and strategy."""
+
+    faults: tuple[str, ...] = ()
+    timeout_factor: float = DEFAULT_TIMEOUT_FACTOR
+    run_id: int = 0
+    out_dir: Path | None = None  # truth.csv, trace.log and summary.json only when given
+    trace: bool = True  # with out_dir: also record trace.log
+    meter_bus: bool = True  # the bus-load report; a campaign leaves it out (it costs ~4 %)
+
+
+@dataclass
+class LoopResult:
+    """The merged summary (plant's with the ECU's report) and the truth rows."""
+
+    summary: dict[str, Any]
+    rows: list[tuple[Any, ...]] = field(repr=False)
+
+
+def split_faults(
+    texts: Sequence[str], codec: Codec
+) -> tuple[FaultInjector | None, FaultInjector | None]:
+    """The plant's and the ECU's injectors, each fault on the side that sends its message.
+
+    ``kill-ecu`` needs a process to kill, so it is rejected here: use ``--loop bus``.
+    """
+    plant: list[faults_mod.FaultSpec] = []
+    ecu: list[faults_mod.FaultSpec] = []
+    for t in texts:
+        spec = faults_mod.parse(t, codec)
+        if spec.kind == "kill-ecu":
+            raise ConfigError(f"fault {t!r}: kill-ecu needs two processes; use the bus loop")
+        assert spec.message is not None
+        senders = codec.spec(spec.message).msg.senders or []
+        (ecu if "ECU" in senders else plant).append(spec)
+    return (
+        FaultInjector(tuple(plant), codec) if plant else None,
+        FaultInjector(tuple(ecu), codec) if ecu else None,
+    )
+
+
+class InProcessLoop:
+    """One lockstep manoeuvre of ``scenario`` against an ECU running ``strategy``."""
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        strategy: str = "ukf",
+        options: LoopOptions | None = None,
+        codec: Codec | None = None,
+    ) -> None:
+        self.scn = scenario
+        self.opt = options or LoopOptions()
+        self.codec = codec or Codec()
+        self.plant_faults, self.ecu_faults = split_faults(self.opt.faults, self.codec)
+        self.plant = PlantSession(
+            self.codec,
+            scenario,
+            run_id=self.opt.run_id,
+            lockstep=True,
+            timeout_factor=self.opt.timeout_factor,
+            clock=self._now,
+        )
+        self.ecu = EcuSession(self.codec, strategy, self.opt.timeout_factor)
+        self.meter = BusLoadMeter(BITRATE)
+        self.metering = False
+        self.plant_faults_on = False  # the plant node arms its faults once Running is out
+        self.ecu_faults_on = False  # the ECU node arms its faults on going ready
+        self.trace: TraceRecorder | None = None
+        self.to_plant: deque[can.Message] = deque()
+        self.frames_to_plant = 0
+        self.frames_to_ecu = 0
+
+    # ------------------------------------------------------------------ the simulated wire
+    def _now(self) -> float:
+        """Simulated time: the plant's manoeuvre time. Round trips are 0 in process."""
+        return self.plant.core.t_s
+
+    def _wire(self, msg: can.Message, to_plant: bool) -> None:
+        """One frame on the wire: stamped, recorded, metered, and handed to the receiver."""
+        msg.timestamp = self._now()
+        if self.trace is not None:
+            self.trace.log(msg, is_rx=to_plant)  # the trace is the plant's view, as on a bus
+        if self.metering and self.opt.meter_bus:
+            self.meter.add(msg, timestamp=msg.timestamp)
+        if to_plant:
+            self.frames_to_plant += 1
+            self.to_plant.append(msg)
+        else:
+            self.frames_to_ecu += 1
+            self._to_ecu(msg)
+
+    def _send(self, frames: list[can.Message], from_plant: bool) -> bool:
+        """Send through the sender's faults; False if one frame was dropped or held back."""
+        inj = self.plant_faults if from_plant else self.ecu_faults
+        t = self.plant.core.t_s if from_plant else self.ecu.t_last
+        ok = True
+        for msg in frames:
+            out: can.Message | None = msg
+            if inj is not None and (self.plant_faults_on if from_plant else self.ecu_faults_on):
+                spec = self.codec.spec_for_id(msg.arbitration_id)
+                if spec is not None:
+                    out = inj.apply(spec.name, msg, t)
+            if out is None:
+                ok = False
+                continue
+            self._wire(out, to_plant=not from_plant)
+        return ok
+
+    def _release(self, from_plant: bool) -> None:
+        inj = self.plant_faults if from_plant else self.ecu_faults
+        if inj is not None and (self.plant_faults_on if from_plant else self.ecu_faults_on):
+            t = self.plant.core.t_s if from_plant else self.ecu.t_last
+            for held in inj.due(t):
+                self._wire(held, to_plant=not from_plant)
+
+    def _to_ecu(self, msg: can.Message) -> None:
+        """The ECU node's loop for one received frame: answer, then release held frames."""
+        ecu = self.ecu
+        ready_before = ecu.state == EcuStatusState.READY
+        out = ecu.on_frame(msg, msg.timestamp)
+        if ecu.state == EcuStatusState.READY and not ready_before:
+            self.ecu_faults_on = True
+        if ecu.state == EcuStatusState.IDLE:
+            self.ecu_faults_on = False  # and disarms them when the run is over
+        self._send(out, from_plant=False)
+        self._release(from_plant=False)
+
+    def _plant_read(self, until_answered: bool) -> None:
+        """The plant's receive loop: take frames until the cycle's answer (or the inbox) ends."""
+        s = self.plant
+        while self.to_plant:
+            if until_answered and s.answered():
+                return
+            s.on_frame(self.to_plant.popleft())
+
+    # ------------------------------------------------------------------ the run
+    def run(self) -> LoopResult:
+        out = self.opt.out_dir
+        truth: rundir.TruthWriter | None = None
+        if out is not None:
+            out.mkdir(parents=True, exist_ok=True)
+            truth = rundir.TruthWriter(out / rundir.TRUTH_CSV)
+            if self.opt.trace:
+                self.trace = TraceRecorder(out / rundir.TRACE_LOG, label="vcan0")
+        rows: list[tuple[Any, ...]] = truth.rows if truth is not None else []
+        t_wall = time.time()
+        t0 = time.perf_counter()
+        try:
+            self._handshake()
+            self._manoeuvre(rows if truth is None else truth)
+        finally:
+            wall_s = time.perf_counter() - t0
+            self.plant.running = False
+            self.metering = self.plant_faults_on = self.ecu_faults_on = False
+            if truth is not None:
+                truth.close()
+            if self.trace is not None:
+                self.trace.close()
+        summary = self._summary(rows, wall_s, t_wall)
+        if out is not None:
+            rundir.write_summary(out, summary)
+        return LoopResult(summary, rows)
+
+    def _handshake(self) -> None:
+        """WaitingForEcu, the ECU's status (ready, its strategy), then Running."""
+        s = self.plant
+        self._send([s.bench_ctrl(BenchState.WAITING_FOR_ECU)], from_plant=True)
+        self._plant_read(until_answered=False)
+        if not s.ecu_ready:
+            raise ConfigError("the in-process ECU did not answer WaitingForEcu")
+        self._send(s.start(time.time()), from_plant=True)
+        self.metering = self.plant_faults_on = True
+
+    def _manoeuvre(self, truth: rundir.TruthWriter | list[tuple[Any, ...]]) -> None:
+        s = self.plant
+        core = s.core
+        add = truth.add if isinstance(truth, rundir.TruthWriter) else truth.append
+        while not core.finished:
+            self._send(s.sensor_frames(), from_plant=True)
+            self._release(from_plant=True)
+            self._send(s.keepalive(), from_plant=True)
+            self._plant_read(until_answered=True)
+            add(s.close_cycle(core.t_s))
+        add(s.final_row())
+        self.metering = self.plant_faults_on = False
+        self._send(s.finish(), from_plant=True)
+        self._plant_read(until_answered=False)
+
+    # ------------------------------------------------------------------ summary
+    def _summary(self, rows: list[tuple[Any, ...]], wall_s: float, t_wall: float) -> dict[str, Any]:
+        """The plant node's summary, merged with the ECU's report as ``sil`` merges it.
+
+        DUPLICATE of ``PlantNode._summary`` (minus the bus fields): to be replaced by a shared
+        ``rundir.plant_summary(session, ...)`` once the lead factors it out of the plant node.
+        """
+        s, scn = self.plant, self.scn
+        tm = s.timing
+        cycles = len(rows)
+        res: dict[str, Any] = {
+            "scenario": scn.name,
+            "mode": "lockstep",
+            "strategy": s.ecu_strategy,
+            "interface": INTERFACE,
+            "channel": None,
+            "bitrate": BITRATE,
+            "seed": scn.seed,
+            "run_id": s.run_id,
+            "aborted": None,
+        }
+        res.update(
+            rundir.run_metrics(
+                rows, scn.sigma0, [st.t_s for st in scn.theta_steps], scn.stop_speed_mps
+            )
+        )
+        res.update(
+            {
+                "cycles": cycles,
+                "late_commands": tm.late + tm.missing,
+                "missing_commands": tm.missing,
+                "late_command_share": (tm.late + tm.missing) / cycles if cycles else None,
+                "fallback_cycles": tm.fallback_cycles,
+                "wall_time_s": round(wall_s, 3),
+                "realtime_factor": (
+                    round(cycles * s.dt / wall_s, 3)
+                    if math.isfinite(wall_s) and wall_s > 0
+                    else None
+                ),
+                "timing": {
+                    "plant": s.report(),
+                    "bus_load": (
+                        bus_load_report(
+                            self.meter,
+                            dbc.predicted_bus_load(self.codec.db, BITRATE, s.ecu_strategy or "ukf"),
+                        )
+                        if self.opt.meter_bus
+                        else None
+                    ),
+                    "bus_load_time_base": "simulated",
+                },
+                "faults": {"plant": self.plant_faults.summary() if self.plant_faults else None},
+                "frames_received": self.frames_to_plant,
+                "error_frames": 0,
+                "decode_errors": s.decode_errors,
+                "started_at_unix": round(t_wall, 3),
+                "software": {"abs_bench": __version__, "python-can": can.__version__},
+                "scenario_definition": scn.to_dict(),
+            }
+        )
+        ecu_rep = {
+            **self.ecu.report(),
+            "faults": self.ecu_faults.summary() if self.ecu_faults else None,
+        }
+        return rundir.merge_ecu_report(res, ecu_rep, None)
+
+
+def run(
+    scenario: Scenario,
+    strategy: str = "ukf",
+    options: LoopOptions | None = None,
+    codec: Codec | None = None,
+) -> LoopResult:
+    """One in-process lockstep run; see :class:`InProcessLoop`."""
+    return InProcessLoop(scenario, strategy, options, codec).run()
+
+
+__all__ = ["InProcessLoop", "LoopOptions", "LoopResult", "run", "split_faults"]
