@@ -1,0 +1,175 @@
+"""One campaign task on a worker: a scenario document in, a small metric record out.
+
+A task is a plain dict (it crosses the network to a Dask worker) and so is its result. A run
+that raises becomes an error row with its message, so one bad sample never stops a campaign.
+Artefacts (truth.csv, trace.log, summary.json) are written only when the task names a folder.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import os
+import shutil
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+import traceback
+from pathlib import Path
+from typing import Any
+
+from abs_bench import rundir
+from abs_bench import scenario as scn_mod
+from abs_bench.codec import Codec
+from abs_bench.errors import AbsBenchError
+
+from .spec import to_toml
+
+METRICS = (
+    "stopping_distance_m",
+    "stopping_time_s",
+    "vx_error_rms_mps",
+    "vx_error_max_mps",
+    "theta_settle_s",
+    "theta_settle_after_jump_s",
+    "sigma0_final_error_pct",
+    "lock_fraction",
+    "peak_slip",
+)
+COUNTS = ("cycles", "late_commands", "missing_commands", "fallback_cycles")
+SCENARIO_COLUMNS = {
+    "plant.theta": "theta",
+    "plant.sigma0": "sigma0",
+    "plant.alpha_rad": "alpha_rad",
+    "plant.v0_mps": "v0_mps",
+    "sensors.seed": "seed",
+}
+LOOPS = ("inprocess", "bus")
+BUS_PORT_BASE = 47000  # --loop bus: base + 2 * (task index % BUS_PORTS), below the tests' range
+BUS_PORTS = 1000
+
+
+@functools.cache
+def _codec() -> Codec:
+    """One codec per worker process: the DBC is parsed once, not per run."""
+    return Codec()
+
+
+def task_key(run: int, strategy: str) -> str:
+    return f"run-{run:06d}-{strategy}"
+
+
+def run_task(task: dict[str, Any]) -> dict[str, Any]:
+    """Run one (sample, strategy); never raises for the run itself (an error row instead)."""
+    t_start = time.time()
+    t0 = time.perf_counter()
+    rec: dict[str, Any] = {
+        "run": task["run"],
+        "strategy": task["strategy"],
+        "scenario": task["scenario"].get("name"),
+        "faults": " ".join(task["faults"]),
+        **task["params"],
+    }
+    try:
+        scn = scn_mod.from_dict(dict(task["scenario"]), src=f"run {task['run']}")
+        for key, attr in SCENARIO_COLUMNS.items():
+            rec.setdefault(key, getattr(scn, attr))
+        if task.get("loop", "inprocess") == "bus":
+            summary = _run_bus(task)
+        else:
+            summary = _run_inprocess(task, scn)
+        rec.update({k: summary.get(k) for k in (*METRICS, *COUNTS)})
+        ecu = (summary.get("timing") or {}).get("ecu") or {}
+        rec["coasted_cycles"] = ecu.get("coasted_cycles")
+        rec["failsafe_events"] = len(ecu.get("failsafe_events") or [])
+        rec["aborted"] = summary.get("aborted")
+        rec["error"] = None
+    except Exception as e:  # noqa: BLE001 - any failure of one run is that run's error row
+        rec["error"] = f"{type(e).__name__}: {e}"
+        if not isinstance(e, AbsBenchError):
+            rec["error"] += " | " + traceback.format_exc(limit=3).splitlines()[-1]
+    rec["compute_s"] = time.perf_counter() - t0
+    rec["t_start"] = t_start
+    rec["t_end"] = time.time()
+    rec["worker"] = f"{socket.gethostname()}:{os.getpid()}"
+    return rec
+
+
+def _keep_dir(task: dict[str, Any]) -> Path | None:
+    keep = task.get("keep_runs")
+    return Path(keep) / task_key(task["run"], task["strategy"]) if keep else None
+
+
+def _run_inprocess(task: dict[str, Any], scn: scn_mod.Scenario) -> dict[str, Any]:
+    from abs_bench import loop  # the orchestration layer, imported on the worker
+
+    out = _keep_dir(task)
+    opts = loop.LoopOptions(
+        faults=tuple(task["faults"]),
+        timeout_factor=float(task.get("timeout_factor", 3.0)),
+        run_id=task["run"] % 256,
+        out_dir=out,
+        meter_bus=out is not None,
+    )
+    return loop.run(scn, task["strategy"], opts, _codec()).summary
+
+
+def _abs_bench_exe() -> list[str]:
+    exe = Path(sys.executable).parent / "abs-bench"
+    if exe.exists():
+        return [str(exe)]
+    found = shutil.which("abs-bench")
+    if found:
+        return [found]
+    return [sys.executable, "-m", "abs_bench.cli"]
+
+
+def _run_bus(task: dict[str, Any]) -> dict[str, Any]:
+    """A real two-process ``sil --mode lockstep`` over udp_multicast on the task's own port."""
+    keep = _keep_dir(task)
+    with tempfile.TemporaryDirectory(prefix="abs-campaign-") as tmp:
+        out = keep if keep is not None else Path(tmp) / "run"
+        out.mkdir(parents=True, exist_ok=True)
+        scn_file = out / "scenario.toml"
+        scn_file.write_text(to_toml(task["scenario"]), encoding="utf-8")
+        port = int(task.get("port", BUS_PORT_BASE))
+        cmd = [
+            *_abs_bench_exe(),
+            "sil",
+            "--mode",
+            "lockstep",
+            "--scenario",
+            str(scn_file),
+            "--strategy",
+            task["strategy"],
+            "--out",
+            str(out),
+            "--interface",
+            "udp_multicast",
+            "--ignore-can-config",
+            "--bus-option",
+            f"port={port}",
+            "--timeout-factor",
+            str(task.get("timeout_factor", 3.0)),
+            "--quiet",
+            "--no-plots",
+            *(x for f in task["faults"] for x in ("--fault", f)),
+        ]
+        proc = subprocess.run(cmd, capture_output=True, text=True, check=False, timeout=3600)
+        summary_path = out / rundir.SUMMARY_JSON
+        if not summary_path.exists():
+            tail = (proc.stderr or proc.stdout).strip().splitlines()[-3:]
+            raise AbsBenchError(f"sil exited {proc.returncode}: {' | '.join(tail)}")
+        return dict(json.loads(summary_path.read_text(encoding="utf-8")))
+
+
+def warm_up() -> float:
+    """Load the compiled kernels and the DBC on a worker, before its first run; seconds."""
+    from ecu_app.core import EcuCore
+
+    t0 = time.perf_counter()
+    _codec()
+    EcuCore.warm_up()
+    return time.perf_counter() - t0
