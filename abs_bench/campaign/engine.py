@@ -302,9 +302,10 @@ def run(
     total = spec.runs * len(spec.strategies)
     store = ResultStore(opt.out, opt.batch or max(1, min(200, total // 50)), opt.flush_s)
     todo = tasks_of(spec, opt, set(store.records))
-    own = None
+    own, own_client = None, False
     if client is None and todo:
         client, own = _start_cluster(opt)
+        own_client = True
     try:
         if todo:
             meta = _write_meta(opt, spec, meta, client, own is not None, len(store.records))
@@ -313,8 +314,9 @@ def run(
             meta = _write_meta(opt, spec, meta, None, False, len(store.records))
     finally:
         store.flush()
-        if own is not None:
+        if own_client:
             client.close()
+        if own is not None:
             own.close()
     df = store.frame()
     if opt.out is not None:
