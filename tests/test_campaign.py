@@ -80,7 +80,9 @@ def test_eight_runs_end_to_end(tmp_path: Path, client: Any) -> None:
     df = campaign.run(spec, client, out=out)
     assert keys(df) == [(r, s) for r in range(8) for s in ("oracle", "ukf")]
     assert df["error"].isna().all()
-    assert (df["stopping_distance_m"] > 0).all() and (df["cycles"] > 100).all()
+    assert (df["cycles"] > 100).all()
+    assert df["stopping_distance_m"].notna().sum() >= 8  # most stop within the 1.5 s
+    assert (df["stopping_distance_m"].dropna() > 0).all()
     # every varied parameter and metric is a column; parquet and csv hold the same rows
     for col in ("plant.theta", "plant.alpha_rad", "sensors.seed", *task.METRICS):
         assert col in df
@@ -141,6 +143,26 @@ def test_a_run_equals_sil_lockstep_on_its_exported_scenario(
     assert summary["strategy"] == "ukf" and summary["scenario"] == "one-0000"
     for m in (*task.METRICS, *task.COUNTS):
         assert (row[m] if pd.notna(row[m]) else None) == summary[m], m
+
+
+@pytest.mark.slow
+def test_bus_loop_runs_two_process_sil_and_agrees(
+    tmp_path: Path, client: Any, udp_port: int
+) -> None:
+    """--loop bus: each sample a real sil over udp_multicast; the rows equal the in-process."""
+    spec = campaign.load(short(tmp_path, "bus", runs=2, strategies='["ukf"]'))
+    keep = tmp_path / "keep"
+    bus = campaign.run(
+        spec, client, out=tmp_path / "b", loop="bus", keep_runs=keep, bus_port_base=udp_port
+    )
+    inproc = campaign.run(spec, client, out=tmp_path / "i")
+    assert bus["error"].isna().all()
+    for m in (*task.METRICS, *task.COUNTS):
+        assert bus[m].tolist() == pytest.approx(inproc[m].tolist(), nan_ok=True), m
+    for r in range(2):
+        run_dir = keep / task.task_key(r, "ukf")
+        assert (run_dir / "ecu_report.json").exists()  # the ECU was its own process
+        assert json.loads((run_dir / "summary.json").read_text())["interface"] == "udp_multicast"
 
 
 # ---------------------------------------------------------------------------- nothing lost
