@@ -19,16 +19,21 @@ compare the two filters.
 
 from __future__ import annotations
 
+import hashlib
+import logging
 import math
 import time
+from pathlib import Path
 
 import numpy as np
 from numba import njit
 
 from abs_bench import kernels
 from abs_bench.errors import ConfigError, ObserverDivergedError
-from abs_bench.kernels import N_MEAS, N_STATE, observer_f_into
+from abs_bench.kernels import N_MEAS, N_STATE, observer_f_into, observer_g_into
 from abs_bench.params import ObserverParams
+
+log = logging.getLogger(__name__)
 
 N_SIGMA = 2 * N_STATE + 1
 """Number of sigma points, 2N+1 (eq. 35)."""
@@ -252,11 +257,14 @@ def ukf_update(
     w0 = cfg[C_W0]
     wi = cfg[C_WI]
     # eqs. 45-46: gamma_i = g(chi_i) = [omega, v_x'], y_hat their weighted mean
-    yh0 = w0 * chi[0, 0]
-    yh1 = w0 * chi[0, 2]
+    gam = ws[W_TMP, 0:N_MEAS]
+    observer_g_into(chi[0], gam)
+    yh0 = w0 * gam[0]
+    yh1 = w0 * gam[1]
     for i in range(1, N_SIGMA):
-        yh0 += wi * chi[i, 0]
-        yh1 += wi * chi[i, 2]
+        observer_g_into(chi[i], gam)
+        yh0 += wi * gam[0]
+        yh1 += wi * gam[1]
     # eqs. 47-48: P_y and P_xy, with the deviations of the redrawn points from x-
     p00 = cfg[C_R]
     p01 = 0.0
@@ -268,8 +276,9 @@ def ukf_update(
         Pn[a, 1] = 0.0
     for i in range(N_SIGMA):
         wt = w0 if i == 0 else wi
-        d0 = chi[i, 0] - yh0
-        d1 = chi[i, 2] - yh1
+        observer_g_into(chi[i], gam)
+        d0 = gam[0] - yh0
+        d1 = gam[1] - yh1
         p00 += wt * d0 * d0
         p01 += wt * d0 * d1
         p11 += wt * d1 * d1
@@ -333,6 +342,45 @@ def ukf_step(
     return ukf_update(x, P, chi, ws, cfg, y0, y1)
 
 
+_INLINES_KERNELS = (ukf_predict, ukf_update, ukf_step)
+"""The kernels here that inline ``abs_bench.kernels`` (f and g) into their machine code."""
+_STAMP_NAME = "ecu_app.ukf.kernels-sha256"
+_cache_checked = False
+
+
+def refresh_stale_cache(force: bool = False) -> bool:
+    """Drop the cached machine code of the filter if ``abs_bench/kernels.py`` has changed.
+
+    numba's cache checks only the timestamp of the caller's own source file (numba issue
+    #1833): after an edit of f in ``abs_bench/kernels.py`` the cached ``ukf_step`` would still
+    run the old f, inlined. So a hash of that file is kept next to the cache; when it differs,
+    the kernels that inline it are recompiled. Runs once per process (at the first filter);
+    returns True if it recompiled.
+    """
+    global _cache_checked
+    if _cache_checked and not force:
+        return False
+    _cache_checked = True
+    stamp = hashlib.sha256(Path(str(kernels.__file__)).read_bytes()).hexdigest()
+    cache_dir = ukf_step.stats.cache_path
+    if cache_dir is None:  # no cache, nothing stale
+        return False
+    path = Path(cache_dir) / _STAMP_NAME
+    try:
+        old = path.read_text().strip()
+    except OSError:
+        old = ""
+    if old == stamp:
+        return False
+    for d in _INLINES_KERNELS:  # callees first: ukf_step inlines the other two
+        d.recompile()
+    try:
+        path.write_text(stamp + "\n")
+    except OSError:  # an unwritable cache only costs a compile per start
+        log.warning("cannot write %s: the filter kernels compile at every start", path)
+    return True
+
+
 _MESSAGES = {
     PREDICT_NOT_PD: "predict (eq. 35)",
     PREDICT_NON_FINITE: "predict",
@@ -384,6 +432,7 @@ class ConstrainedUKF:
         if not (math.isfinite(params.beta) and params.beta >= 0.0):
             # eq. 36: beta >= 0 keeps the weights non-negative and the covariance PSD
             raise ConfigError(f"ObserverParams.beta must be >= 0, got {params.beta!r}")
+        refresh_stale_cache()
         self._params = params
         self._cfg = pack_config(params, quantisation_var)
         self._vp = kernels.pack_vehicle(params.vehicle)

@@ -12,6 +12,7 @@ import json
 import math
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -38,7 +39,7 @@ from abs_bench.kernels import (
     z_decay_rate,
     z_exact_step,
 )
-from abs_bench.params import ActuatorParams, VehicleParams
+from abs_bench.params import ActuatorParams, ObserverParams, VehicleParams
 from ecu_app import ukf as ukf_mod
 
 VP = VehicleParams()
@@ -216,3 +217,34 @@ def test_warm_up_compiles_every_entry_point_in_a_fresh_process() -> None:
 def test_warm_up_in_process_returns_seconds() -> None:
     assert kernels.warm_up() >= 0.0
     assert ukf_mod.warm_up() >= 0.0
+
+
+def test_filter_propagates_with_exactly_the_shared_f() -> None:
+    """ukf_predict inlines kernels.observer_f_into: its points are f of the drawn points."""
+    op = ObserverParams(z_substeps=2)
+    f = ukf_mod.ConstrainedUKF(op)
+    f.reset(92.0, -1.0, 27.0)
+    f.step(300.0, (91.5, -1.5))
+    x, P = f.x, f.P
+    chi = np.empty((ukf_mod.N_SIGMA, 6))
+    cfg = ukf_mod.pack_config(op, (0.0, 0.0))
+    assert ukf_mod.draw_sigma_points(x, P, cfg, np.empty((6, 6)), chi)
+    f.predict(450.0)
+    lo, hi = ukf_mod.state_bounds(op)
+    expected = [np.clip(observer_f(row, 450.0, VPK, op.dt_s, 2), lo, hi) for row in chi]
+    np.testing.assert_array_equal(f.sigmas_propagated, np.array(expected))
+
+
+def test_a_changed_kernels_file_recompiles_the_filter() -> None:
+    """numba's cache misses edits in other files (numba #1833); the hash stamp catches them."""
+    cache_dir = ukf_mod.ukf_step.stats.cache_path
+    if cache_dir is None:
+        pytest.skip("numba caching is off")
+    stamp = Path(cache_dir) / ukf_mod._STAMP_NAME
+    ukf_mod.refresh_stale_cache(force=True)
+    assert not ukf_mod.refresh_stale_cache(force=True)  # up to date: nothing to do
+    good = stamp.read_text()
+    stamp.write_text("0" * 64 + "\n")  # as after an edit of abs_bench/kernels.py
+    assert ukf_mod.refresh_stale_cache(force=True)
+    assert stamp.read_text() == good
+    assert ukf_mod.warm_up() > 0.0  # and the recompiled filter runs
