@@ -14,8 +14,11 @@ Parameters enter as float64 arrays packed once from the frozen dataclasses
 Compilation: ``cache=True`` stores the machine code next to this file in ``__pycache__``; when
 that directory is not writable (a read-only install), numba falls back to a user-wide cache
 directory (``NUMBA_CACHE_DIR`` overrides both). The first start after an install or a source
-change compiles (seconds); later starts load from the cache (tens of ms). Call
-:func:`warm_up` before a node announces itself ready, so no compilation falls into the loop.
+change compiles (about 3 s for these and the filter's); later starts load from the cache
+(about 0.2 s). Call :func:`warm_up` before a node announces itself ready, so no compilation
+falls into the loop. numba's cache checks only the caller's own file: a kernel in another file
+that inlines these (``ecu_app.ukf``) keeps running the old code after an edit here unless it
+recompiles, which ``ecu_app.ukf.refresh_stale_cache`` does. Kernels within this file are safe.
 """
 
 from __future__ import annotations
