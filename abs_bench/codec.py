@@ -26,6 +26,7 @@ from cantools.database.conversion import BaseConversion, IdentityConversion, Lin
 
 from . import dbc
 from .errors import DbcError, FrameDecodeError
+from .protocol import check_against_dbc
 
 CrcFunction = Callable[[bytes | bytearray, int], int]
 
@@ -337,6 +338,7 @@ class Codec:
 
     def __init__(self, db: Database | None = None, fast: bool = True) -> None:
         self.db = db or dbc.load_database()
+        check_against_dbc(self.db)  # the bench's state names are the DBC's value tables
         loop_s = min((dbc.cycle_time_s(m) for m in self.db.messages), default=0.0)
         self.specs = {m.name: _spec(m, loop_s, fast) for m in self.db.messages}
         self._by_id = {s.frame_id: s for s in self.specs.values()}

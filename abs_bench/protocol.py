@@ -88,8 +88,15 @@ _ENUMS: dict[str, type[enum.IntEnum]] = {
 
 
 def check_against_dbc(db: Database) -> None:
-    """Raise DbcError unless every value table in the DBC matches the names used here."""
+    """Raise DbcError unless every value table in the DBC matches the names used here.
+
+    A database without the bench's messages (a test's own DBC) has nothing to check; a bench
+    DBC that lacks them is refused by ``dbc.load_database`` already.
+    """
+    present = {m.name for m in db.messages}
     for msg_name, sig_name, names in _TABLES:
+        if msg_name not in present:
+            continue
         sig = db.get_message_by_name(msg_name).get_signal_by_name(sig_name)
         table = {int(k): str(v) for k, v in (sig.choices or {}).items()}
         want = dict(enumerate(names))

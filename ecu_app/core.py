@@ -8,31 +8,17 @@ class directly from a trace.
 
 from __future__ import annotations
 
-import enum
 import math
 from typing import NamedTuple
 
-from abs_bench.dbc import STRATEGIES
-from abs_bench.errors import ConfigError, ObserverDivergedError
+from abs_bench.errors import ConfigError, DataError, ObserverDivergedError
 from abs_bench.model import slip
 from abs_bench.params import ControllerParams, ObserverParams
+from abs_bench.protocol import STRATEGIES, BrakeStatus
 
 from . import ukf as ukf_mod
 from .controller import SlipController, reference_slip
 from .ukf import ConstrainedUKF
-
-
-class EcuState(enum.IntEnum):
-    """Values of BrakeCmd_Status in the DBC."""
-
-    STANDBY = 0
-    DRIVER_BRAKE = 1
-    ABS_CONTROL = 2
-    FAILSAFE_TIMEOUT = 3
-    FAILSAFE_INVALID = 4
-    RECOVERING = 5
-    FINISHED = 6
-    ERROR = 7
 
 
 class CycleInput(NamedTuple):
@@ -52,7 +38,7 @@ class CycleOutput(NamedTuple):
 
     torque_Nm: float
     abs_active: bool
-    status: EcuState
+    status: BrakeStatus
     v_x_hat: float
     theta_hat: float
     sigma0_hat: float
@@ -114,7 +100,7 @@ class EcuCore:
         y = None if omega_meas is None or a_meas is None else (omega_meas, a_meas)
         if not self.started:
             if omega_meas is None or a_meas is None:
-                raise ConfigError("the first ECU cycle needs both sensor values")
+                raise DataError("the first ECU cycle needs both sensor values")
             # rolling freely at the start, so r*omega is the best speed guess there is
             self.ukf.reset(omega_meas, a_meas, vp.r_m * omega_meas)
             self.started = True
@@ -135,7 +121,7 @@ class EcuCore:
         v_ctrl, omega_ctrl = v_hat, omega_hat
         if self.strategy == "oracle":
             if inp.true_v_x is None or inp.true_theta is None:
-                raise ConfigError("the oracle strategy needs the ABS_PlantTruth frame every cycle")
+                raise DataError("the oracle strategy needs the ABS_PlantTruth frame every cycle")
             v_ctrl = inp.true_v_x
             lambda_d = reference_slip(inp.true_theta, self.cp)
         elif self.strategy == "vref":
@@ -155,11 +141,11 @@ class EcuCore:
         # the command goes on the bus quantised; the observer must use what the plant gets
         self.last_torque = round(out.torque_Nm / self.torque_lsb) * self.torque_lsb
         if out.abs_active:
-            status = EcuState.ABS_CONTROL
+            status = BrakeStatus.ABS_CONTROL
         elif self.ctrl.finished:
-            status = EcuState.FINISHED
+            status = BrakeStatus.FINISHED
         else:
-            status = EcuState.DRIVER_BRAKE
+            status = BrakeStatus.DRIVER_BRAKE
         self.k += 1
         if not (
             math.isfinite(v_hat) and math.isfinite(theta_hat) and math.isfinite(self.last_torque)

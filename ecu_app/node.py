@@ -112,7 +112,11 @@ class EcuNode:
 
     def _serve(self) -> int:
         s = self.session
-        self._say(f"ecu: {self.resolved.describe()}; strategy {s.strategy}; waiting for the plant")
+        warm = s.core.warm_up()  # compiled before the first announcement: no JIT in the loop
+        self._say(
+            f"ecu: {self.resolved.describe()}; strategy {s.strategy}; kernels ready in "
+            f"{warm:.2f} s; waiting for the plant"
+        )
         while not self._stop:
             wait = 0.0002 if (s.pending is not None and not s.lockstep) else 0.05
             msg = self.port.recv(wait)

@@ -29,7 +29,7 @@ import numpy as np
 from numba import njit
 
 from abs_bench import kernels
-from abs_bench.errors import ConfigError, ObserverDivergedError
+from abs_bench.errors import ConfigError, DataError, ObserverDivergedError
 from abs_bench.kernels import N_MEAS, N_STATE, observer_f_into, observer_g_into
 from abs_bench.params import ObserverParams
 
@@ -457,7 +457,7 @@ class ConstrainedUKF:
         """
         vals = (omega_meas, a_meas, v_x0_guess)
         if not all(math.isfinite(v) for v in vals):
-            raise ConfigError(
+            raise DataError(
                 f"ConstrainedUKF.reset: non-finite initial values (omega, a, v_x0) = {vals!r}"
             )
         p = self._params
@@ -475,13 +475,13 @@ class ConstrainedUKF:
         (``x`` gives a copy).
         """
         if not math.isfinite(M_b):
-            raise ConfigError(f"ConstrainedUKF.predict: brake torque M_b = {M_b!r} is not finite")
+            raise DataError(f"ConstrainedUKF.predict: brake torque M_b = {M_b!r} is not finite")
         has_y = y is not None
         y0 = y1 = 0.0
         if y is not None:
             try:
                 y0, y1 = self._check_y(y)
-            except ConfigError:
+            except DataError:
                 self.predict(M_b)  # as predict-then-update: the filter stays at the prediction
                 raise
         status = ukf_step(
@@ -511,7 +511,7 @@ class ConstrainedUKF:
     def predict(self, M_b: float) -> None:
         """Time update, eqs. 35-42: draw and project, propagate and project, mean and cov + Q."""
         if not math.isfinite(M_b):
-            raise ConfigError(f"ConstrainedUKF.predict: brake torque M_b = {M_b!r} is not finite")
+            raise DataError(f"ConstrainedUKF.predict: brake torque M_b = {M_b!r} is not finite")
         status = ukf_predict(
             self._x, self._P, self._sigmas_propagated, self._ws, self._cfg, self._vp, float(M_b)
         )
@@ -523,7 +523,7 @@ class ConstrainedUKF:
     def update(self, y: tuple[float, float] | np.ndarray) -> None:
         """Measurement update, eqs. 43-51, on sigma points redrawn from the a-priori (x-, P-).
 
-        A malformed ``y`` raises ConfigError and leaves the filter at the prediction.
+        A malformed ``y`` raises DataError and leaves the filter at the prediction.
         """
         y0, y1 = self._check_y(y)
         status = ukf_update(self._x, self._P, self._sigmas_redrawn, self._ws, self._cfg, y0, y1)
@@ -541,7 +541,7 @@ class ConstrainedUKF:
         except (TypeError, ValueError):
             y0 = y1 = math.nan
         if not (math.isfinite(y0) and math.isfinite(y1)):
-            raise ConfigError(
+            raise DataError(
                 f"ConstrainedUKF.update: measurement y = {y!r} must be two finite values "
                 "[omega rad/s, v_x' m/s^2]"
             )

@@ -15,25 +15,6 @@ from abs_bench.model import PlantState, Road, driver_demand, slip
 from abs_bench.params import ActuatorParams, VehicleParams
 from abs_bench.scenario import Scenario
 
-TRUTH_COLUMNS = (
-    "t_s",
-    "omega_radps",
-    "v_x_mps",
-    "z_m",
-    "mu",
-    "slip",
-    "theta",
-    "sigma0_per_m",
-    "a_x_mps2",
-    "distance_m",
-    "torque_applied_Nm",
-    "torque_cmd_Nm",
-    "torque_driver_Nm",
-    "omega_meas_radps",
-    "a_meas_mps2",
-    "cmd_source",
-)
-
 
 class Measurement(NamedTuple):
     """One sample of the two sensors, before the frame encoding quantises it."""
@@ -127,7 +108,7 @@ class PlantCore:
         self.k += 1
 
     def truth_row(self, torque_cmd: float, torque_driver: float, source: str) -> tuple:
-        """The truth columns (``TRUTH_COLUMNS``) at the current instant."""
+        """The truth columns (``rundir.TRUTH_COLUMNS``) at the current instant."""
         s = self.state
         t = self.k * self.dt
         return (

@@ -23,7 +23,7 @@ from typing import Any, TextIO
 import can
 from tqdm import tqdm
 
-from abs_bench import __version__, dbc, rundir
+from abs_bench import __version__, dbc, kernels, rundir
 from abs_bench.bus import ResolvedBus
 from abs_bench.codec import Codec
 from abs_bench.errors import BusError, BusTimeoutError
@@ -149,6 +149,7 @@ class PlantNode:
         aborted: str | None = None
         wall_s = math.nan
         try:
+            kernels.warm_up()  # compiled before the handshake: no JIT in the 1 ms loop
             self.wait_for_ecu()
             wall_s = self._manoeuvre(truth)
         except KeyboardInterrupt:

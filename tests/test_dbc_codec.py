@@ -9,7 +9,7 @@ import cantools
 import pytest
 from cantools.autosar import check_profile2_crc
 
-from abs_bench import dbc
+from abs_bench import dbc, protocol
 from abs_bench.codec import Codec
 from abs_bench.errors import DbcError, FrameDecodeError
 
@@ -180,4 +180,4 @@ def test_missing_signal_is_named(codec):
 
 def test_strategy_names_follow_the_dbc_value_table(codec):
     sig = codec.spec(dbc.ECU_STATUS).msg.get_signal_by_name("EcuStatus_Strategy")
-    assert tuple(str(sig.choices[i]) for i in sorted(sig.choices)) == dbc.STRATEGIES
+    assert tuple(str(sig.choices[i]) for i in sorted(sig.choices)) == protocol.STRATEGIES

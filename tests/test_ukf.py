@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 from filterpy.kalman import JulierSigmaPoints, UnscentedKalmanFilter
 
-from abs_bench.errors import AbsBenchError, ConfigError, ObserverDivergedError
+from abs_bench.errors import AbsBenchError, ConfigError, DataError, ObserverDivergedError
 from abs_bench.kernels import pack_actuator, pack_vehicle, plant_cycle, vehicle_accel
 from abs_bench.model import PlantState, Road, slip, z_exact_step
 from abs_bench.params import ActuatorParams, ObserverParams, VehicleParams
@@ -347,7 +347,7 @@ def _running_filter() -> ConstrainedUKF:
 @pytest.mark.parametrize("y", [(math.nan, 0.0), (92.0, math.inf), (92.0,), (1.0, 2.0, 3.0)])
 def test_bad_measurement_is_a_clear_error(y: tuple[float, ...]) -> None:
     ukf = _running_filter()
-    with pytest.raises(ConfigError, match="measurement"):
+    with pytest.raises(DataError, match="measurement"):
         ukf.update(y)  # type: ignore[arg-type]
     assert np.all(np.isfinite(ukf.x)) and np.all(np.isfinite(ukf.P))
     ukf.step(100.0, (92.4, -0.6))  # and the filter carries on
@@ -355,9 +355,9 @@ def test_bad_measurement_is_a_clear_error(y: tuple[float, ...]) -> None:
 
 def test_bad_torque_and_config_are_clear_errors() -> None:
     ukf = _running_filter()
-    with pytest.raises(ConfigError, match="M_b"):
+    with pytest.raises(DataError, match="M_b"):
         ukf.step(math.nan, (92.0, 0.0))
-    with pytest.raises(ConfigError, match="reset"):
+    with pytest.raises(DataError, match="reset"):
         ukf.reset(math.nan, 0.0, 27.0)
     with pytest.raises(ConfigError, match="quantisation_var"):
         ConstrainedUKF(ObserverParams(), quantisation_var=(-1.0, 0.0))
