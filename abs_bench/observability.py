@@ -159,7 +159,10 @@ class DiscreteModel:
         return np.array([self.g(x) for x in X]).reshape(X.shape[0], self.n_out)
 
 
-@njit(cache=True)
+# cache=False on purpose: numba's cache checks only this file, so a cached copy would keep an
+# old f inlined after an edit of abs_bench/kernels.py (numba #1833, see kernels' docstring).
+# Compiling these two small loops costs about a second per process.
+@njit(cache=False)
 def _ecu_f_rows(X: np.ndarray, U: np.ndarray, vp: np.ndarray, dt: float, n_sub: int) -> np.ndarray:
     """kernels.observer_f_into over the rows of X: the ECU's f, without a Python call per row."""
     out = np.empty_like(X)
@@ -168,7 +171,7 @@ def _ecu_f_rows(X: np.ndarray, U: np.ndarray, vp: np.ndarray, dt: float, n_sub: 
     return out
 
 
-@njit(cache=True)
+@njit(cache=False)
 def _ecu_g_rows(X: np.ndarray) -> np.ndarray:
     """kernels.observer_g_into over the rows of X."""
     out = np.empty((X.shape[0], kernels.N_MEAS))
