@@ -674,14 +674,30 @@ def _spearman(a: np.ndarray, b: np.ndarray) -> float | None:
     return float(np.corrcoef(ra, rb)[0, 1])
 
 
+SKIP_S = 0.3
+"""The first 0.3 s are left out of the v_x comparisons, as SPEC 6 does for the v_x error: the
+filter is still converging from its initial guess (1.1 v_x0)."""
+SMOOTH_S = 0.5
+"""Rolling median span for "when is v_x least observable": single windows scatter by 10x."""
+
+
+def _smoothed_log(values: np.ndarray, n: int) -> np.ndarray:
+    import pandas as pd
+
+    s = pd.Series(np.log10(np.maximum(values, 1e-300)))
+    return np.asarray(s.rolling(n, center=True, min_periods=1).median().to_numpy())
+
+
 def summary_entry(result: Result) -> dict[str, Any]:
     """The ``observability`` entry of ``summary.json``: the run in a few numbers.
 
     Condition numbers are over the windows whose middle row has ABS active; shares are of
-    windows, which is of time since they are evenly spaced. ``vx_info_*`` is the v_x
-    information with the other states unknown (``Result.info``), and
-    ``spearman_vx_info_vs_error`` the rank correlation between it and the window's v_x error
-    RMS: negative means the error is larger where v_x is less observable.
+    windows, which is of time since they are evenly spaced. ``vx_info`` is the v_x
+    information with the other states unknown (``Result.info``). The v_x comparisons use the
+    windows from ``SKIP_S`` on: ``t_vx_info_min_s`` is where the rolling median (over
+    ``SMOOTH_S``) of the v_x information is lowest, ``t_vx_err_max_s`` the window with the
+    largest v_x error RMS, and ``spearman_vx_info_vs_error`` the rank correlation between the
+    two per window: negative means the error is larger where v_x is less observable.
     """
     opt = result.options
     names = result.state_names
@@ -692,19 +708,24 @@ def summary_entry(result: Result) -> dict[str, Any]:
     vx = names.index("v_x") if "v_x" in names else 1
     vx_info = result.info[:, vx]
     vx_err, _ = window_errors(result)
-    i_min = int(np.argmin(vx_info))
-    has_err = np.isfinite(vx_err)
-    i_err = int(np.nanargmax(np.where(has_err, vx_err, -np.inf))) if has_err.any() else None
-    # skip the first 0.3 s as SPEC 6 does for the v_x error: the filter is still converging
-    late = result.t_start >= 0.3
-    i_err_late = (
-        int(np.flatnonzero(late)[np.nanargmax(np.where(has_err[late], vx_err[late], -np.inf))])
-        if (has_err & late).any()
-        else None
-    )
+    late = np.flatnonzero(result.t_start >= SKIP_S)
+    n_smooth = max(1, int(round(SMOOTH_S * 1e3 / opt.stride_ms)))
+    i_min: int | None = None
+    i_err: int | None = None
+    rho: float | None = None
+    if late.size:
+        smooth = _smoothed_log(vx_info[late], n_smooth)
+        i_min = int(late[int(np.argmin(smooth))])
+        err = vx_err[late]
+        if np.isfinite(err).any():
+            i_err = int(late[int(np.nanargmax(np.where(np.isfinite(err), err, -np.inf)))])
+        rho = _spearman(vx_info[late], err)
 
     def f(v: Any) -> float | None:
         return None if v is None or not math.isfinite(float(v)) else float(v)
+
+    def at(i: int | None) -> float | None:
+        return None if i is None else float(result.t_start[i])
 
     return {
         "window_ms": opt.window_ms,
@@ -722,14 +743,11 @@ def summary_entry(result: Result) -> dict[str, Any]:
         },
         "eq29_near_share": float(np.mean(result.eq29_near)),
         "vx_info_median_abs": f(np.median(vx_info[act])) if act.any() else None,
-        "vx_info_min": f(vx_info[i_min]),
-        "t_vx_info_min_s": float(result.t_start[i_min]),
+        "vx_info_min": f(np.min(vx_info[late])) if late.size else None,
+        "t_vx_info_min_s": at(i_min),
         "vx_err_rms_max_mps": f(vx_err[i_err]) if i_err is not None else None,
-        "t_vx_err_max_s": float(result.t_start[i_err]) if i_err is not None else None,
-        "t_vx_err_max_after_0_3_s": (
-            float(result.t_start[i_err_late]) if i_err_late is not None else None
-        ),
-        "spearman_vx_info_vs_error": _spearman(vx_info, vx_err),
+        "t_vx_err_max_s": at(i_err),
+        "spearman_vx_info_vs_error": rho,
     }
 
 
@@ -762,7 +780,7 @@ _TABLE_COLUMNS = (
     ("weakest_state", "weakest most often", "{}"),
     ("vx_info_median_abs", "v_x info median (ABS)", "{:.3g}"),
     ("t_vx_info_min_s", "v_x least observable at [s]", "{:.2f}"),
-    ("t_vx_err_max_after_0_3_s", "largest v_x error at [s]", "{:.2f}"),
+    ("t_vx_err_max_s", "largest v_x error at [s]", "{:.2f}"),
     ("spearman_vx_info_vs_error", "rank corr. info vs error", "{:+.2f}"),
     ("eq29_near_share", "near eq. 29", "{:.0%}"),
 )

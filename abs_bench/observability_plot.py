@@ -168,7 +168,7 @@ def write_figure(run_dir: Path, result: Result) -> Path:
         label="v_x information, others unknown (1/Cramer-Rao std)",
     )
     ax.axhline(1.0, color="k", ls=":", lw=0.8, label="1: one window pins it to one nominal range")
-    ax.set_ylabel("noise stds per\nnominal range [-]")
+    ax.set_ylabel("singular value [noise std\nper nominal range]")
 
     ax = axes[2]
     share = result.direction**2

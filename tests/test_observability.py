@@ -337,7 +337,7 @@ def test_observability_of_a_real_run(tmp_path: Path, udp_port: int) -> None:
     assert (df["cond"] >= 1.0).all()
     assert df["rank"].between(1, 6).all()
     dirs = df[[f"dir_{n}" for n in ob.STATE_NAMES]].to_numpy()
-    np.testing.assert_allclose(np.linalg.norm(dirs, axis=1), 1.0, rtol=1e-9)
+    np.testing.assert_allclose(np.linalg.norm(dirs, axis=1), 1.0, rtol=1e-5)  # CSV: 6 digits
     summary = json.loads((out / "summary.json").read_text())
     assert summary["scenario"] == "high_mu" and "stopping_distance_m" in summary
     e = summary["observability"]
