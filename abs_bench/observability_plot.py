@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .observability import Result
+from .observability_core import Result
 from .plots import DPI, PAGE_SIZE_IN, _figure, _spans
 
 if TYPE_CHECKING:
