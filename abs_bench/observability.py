@@ -18,7 +18,8 @@ measurements can tell the UKF about each state through the model it really runs:
   is the Cramer-Rao bound of that direction from that window alone, in nominal ranges.
 
 Per window it reports the singular values, the condition number, the numerical rank at a
-relative tolerance, the least observable direction as a unit combination of the scaled states,
+relative tolerance (structural) and against an absolute noise floor (what one window of noisy
+data resolves), the least observable direction as a unit combination of the scaled states,
 and whether the window lies near the paper's eq. 29 singularity (:func:`eq29_denominator`).
 The mathematics is in :mod:`abs_bench.observability_core` (re-exported here), the figure in
 :mod:`abs_bench.observability_plot`; this module is the run-folder side: reading
@@ -169,6 +170,7 @@ def to_frame(result: Result) -> Any:
         "abs_active": result.abs_active.astype(int),
         "cond": result.cond,
         "rank": result.rank,
+        "noise_rank": result.noise_rank,
         "weakest_state": [names[i] for i in result.weakest],
     }
     for i in range(result.sv.shape[1]):
@@ -262,6 +264,8 @@ def summary_entry(result: Result) -> dict[str, Any]:
         "cond_worst_abs": f(np.max(cond_act)) if cond_act.size else None,
         "cond_finite_share_abs": float(finite_act.size / cond_act.size) if cond_act.size else None,
         "share_rank_below_full": float(np.mean(result.rank < len(names))),
+        "noise_floor": opt.noise_floor,
+        "noise_rank_median_abs": f(np.median(result.noise_rank[act])) if act.any() else None,
         "weakest_state": names[int(np.argmax(counts))],
         "weakest_share": {
             n: float(c / result.n_windows) for n, c in zip(names, counts, strict=True)
@@ -302,6 +306,7 @@ _TABLE_COLUMNS = (
     ("cond_median_abs", "cond. median (ABS)", "{:.3g}"),
     ("cond_worst_abs", "cond. worst (ABS)", "{:.3g}"),
     ("share_rank_below_full", "time rank < 6", "{:.0%}"),
+    ("noise_rank_median_abs", "noise rank median (ABS)", "{:.0f}"),
     ("weakest_state", "weakest most often", "{}"),
     ("vx_info_median_abs", "v_x info median (ABS)", "{:.3g}"),
     ("t_vx_info_min_s", "v_x least observable at [s]", "{:.2f}"),

@@ -77,14 +77,19 @@ class Options:
     """How the analysis samples the run.
 
     ``tol`` is relative: a singular value counts towards the rank if it is at least ``tol``
-    times the largest one of its window. ``jac_step`` and ``gramian_step`` are the central
-    difference and Gramian perturbation sizes in nominal ranges. ``eq29_tol_mps2`` is the RMS
-    over a window of the eq. 29 denominator below which the window is marked singular.
+    times the largest one of its window (structural rank: what the model can tell apart at
+    all). ``noise_floor`` is absolute, in noise stds per nominal range: the "noise rank" counts
+    the directions one window alone resolves to better than one nominal range (Cramer-Rao
+    std 1/s below 1), which is what a single window of noisy data can do. ``jac_step`` and
+    ``gramian_step`` are the central difference and Gramian perturbation sizes in nominal
+    ranges. ``eq29_tol_mps2`` is the RMS over a window of the eq. 29 denominator below which
+    the window is marked singular.
     """
 
     window_ms: float = 50.0
     stride_ms: float = 10.0
     tol: float = 1e-6
+    noise_floor: float = 1.0
     jac_step: float = 1e-6
     gramian_step: float = 1e-3
     eq29_tol_mps2: float = 0.1
@@ -95,6 +100,7 @@ class Options:
             ("window_ms", self.window_ms, 1.0, 10_000.0),
             ("stride_ms", self.stride_ms, 0.1, 10_000.0),
             ("tol", self.tol, 1e-15, 0.5),
+            ("noise_floor", self.noise_floor, 0.0, 1e6),
             ("jac_step", self.jac_step, 1e-12, 1e-2),
             ("gramian_step", self.gramian_step, 1e-9, 0.1),
             ("eq29_tol_mps2", self.eq29_tol_mps2, 0.0, 1e3),
@@ -435,7 +441,8 @@ def empirical_gramians(
 class Result:
     """Per-window observability along one trajectory (arrays have one row per window).
 
-    ``sv`` are the singular values of the scaled observability matrix, largest first;
+    ``sv`` are the singular values of the scaled observability matrix, largest first; ``rank``
+    and ``noise_rank`` count them against ``Options.tol`` and ``Options.noise_floor``;
     ``direction`` is the right singular vector of the smallest (unit length in scaled states,
     sign chosen so its largest component is positive); ``weakest`` indexes its largest
     component. ``info`` is the per-state information with the other five unknown,
@@ -450,6 +457,7 @@ class Result:
     sv: np.ndarray
     cond: np.ndarray
     rank: np.ndarray
+    noise_rank: np.ndarray
     direction: np.ndarray
     weakest: np.ndarray
     info: np.ndarray
@@ -501,6 +509,7 @@ def analyse_trajectory(
     with np.errstate(divide="ignore"):
         cond = np.where(s_min > 0.0, s_max / np.where(s_min > 0.0, s_min, 1.0), np.inf)
     rank = (s >= opt.tol * s_max[:, None]).sum(axis=1)
+    noise_rank = (s >= opt.noise_floor).sum(axis=1)
     direction = Vt[:, -1, :].copy()
     big = np.argmax(np.abs(direction), axis=1)
     sign = np.sign(direction[np.arange(direction.shape[0]), big])
@@ -530,6 +539,7 @@ def analyse_trajectory(
         sv=s,
         cond=cond,
         rank=rank,
+        noise_rank=noise_rank,
         direction=direction,
         weakest=big,
         info=info,

@@ -124,6 +124,7 @@ def test_linear_system_with_known_observability_matrix() -> None:
     np.testing.assert_allclose(res.sv[:, :2], math.sqrt(n), rtol=1e-9)
     np.testing.assert_allclose(res.sv[:, 2:], 0.0, atol=1e-6)
     assert (res.rank == 2).all()
+    assert (res.noise_rank == 2).all()  # sqrt(20) noise stds >= the floor of 1
     np.testing.assert_allclose(res.gramian_sv[:, :2], math.sqrt(n), rtol=1e-9)
 
 

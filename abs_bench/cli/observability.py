@@ -51,6 +51,13 @@ def add_subparser(subparsers: Any) -> argparse.ArgumentParser:
         f"(default {d.tol:g})",
     )
     sp.add_argument(
+        "--noise-floor",
+        type=float,
+        default=d.noise_floor,
+        help="singular value (noise stds per nominal range) a direction needs to count "
+        f"towards the noise rank (default {d.noise_floor:g})",
+    )
+    sp.add_argument(
         "--eq29-tol",
         type=float,
         default=d.eq29_tol_mps2,
@@ -67,7 +74,11 @@ def cmd_observability(a: argparse.Namespace) -> int:
     if not run_dir.is_dir():
         raise DataError(f"{run_dir}: no such run folder")
     options = obs.Options(
-        window_ms=a.window_ms, stride_ms=a.stride_ms, tol=a.tol, eq29_tol_mps2=a.eq29_tol
+        window_ms=a.window_ms,
+        stride_ms=a.stride_ms,
+        tol=a.tol,
+        noise_floor=a.noise_floor,
+        eq29_tol_mps2=a.eq29_tol,
     )
     result = obs.analyse_run(run_dir, options)
     paths = obs.write_outputs(run_dir, result, plot=not a.no_plot)
