@@ -152,7 +152,7 @@ def write_figure(run_dir: Path, result: Result) -> Path:
         color="k",
         ls="--",
         lw=0.8,
-        label=f"1/tol = {1.0 / opt.tol:g}: rank < 6 above",
+        label=f"1/tol = {1.0 / opt.tol:g}: rank of O < 6 above",
     )
     ax.set_ylabel("condition number [-]")
 
