@@ -27,8 +27,7 @@ import pytest
 from cli_helpers import abs_bench, run_cli
 
 from abs_bench import plots, report
-from plant_emulator.core import TRUTH_COLUMNS
-from plant_emulator.node import EST_COLUMNS
+from abs_bench.rundir import EST_COLUMNS, TRUTH_COLUMNS
 
 ROOT = Path(__file__).resolve().parent.parent
 DOCS_RESULTS = ROOT / "docs" / "report" / "results.csv"
@@ -106,26 +105,54 @@ def synthetic_run(run_dir: Path, strategy: str = "ukf", jump_s: float = 1.0) -> 
         w.writerow(header)
         for k, tk in enumerate(t):
             row = {
-                "t_s": tk, "omega_radps": v[k] * (1 - slip[k]) / 0.3, "v_x_mps": v[k],
-                "z_m": -0.005, "mu": 0.6, "slip": slip[k], "theta": theta[k],
-                "sigma0_per_m": 110.0, "a_x_mps2": -8.0, "distance_m": 27.78 * tk - 4 * tk**2,
-                "torque_applied_Nm": 800.0, "torque_cmd_Nm": 810.0,
+                "t_s": tk,
+                "omega_radps": v[k] * (1 - slip[k]) / 0.3,
+                "v_x_mps": v[k],
+                "z_m": -0.005,
+                "mu": 0.6,
+                "slip": slip[k],
+                "theta": theta[k],
+                "sigma0_per_m": 110.0,
+                "a_x_mps2": -8.0,
+                "distance_m": 27.78 * tk - 4 * tk**2,
+                "torque_applied_Nm": 800.0,
+                "torque_cmd_Nm": 810.0,
                 "torque_driver_Nm": min(3000.0, 15000 * tk),
-                "omega_meas_radps": 0.0, "a_meas_mps2": -8.0 + math.sin(k),
+                "omega_meas_radps": 0.0,
+                "a_meas_mps2": -8.0 + math.sin(k),
                 "cmd_source": "driver_fallback" if fallback[k] else "ecu",
-                "est_fresh": int(k % 20 == 0), "vx_hat_mps": v[k] + 0.05,
-                "theta_hat": theta[k] * 1.02, "sigma0_hat_per_m": 108.0, "slip_hat": slip[k],
-                "lambda_d": 0.2, "est_coasting": 0, "abs_active": int(tk > 0.1), "ecu_status": 2,
+                "est_fresh": int(k % 20 == 0),
+                "vx_hat_mps": v[k] + 0.05,
+                "theta_hat": theta[k] * 1.02,
+                "sigma0_hat_per_m": 108.0,
+                "slip_hat": slip[k],
+                "lambda_d": 0.2,
+                "est_coasting": 0,
+                "abs_active": int(tk > 0.1),
+                "ecu_status": 2,
             }
             w.writerow([row[c] for c in header])
     summary = {
-        "scenario": "synthetic", "mode": "lockstep", "strategy": strategy, "seed": 1,
-        "interface": "udp_multicast", "channel": "ff15::1", "aborted": None,
-        "stopping_distance_m": 44.5 + (strategy == "locked") * 8, "stopping_time_s": 2.9,
-        "vx_error_rms_mps": 0.05, "vx_error_max_mps": 0.1, "theta_settle_s": 0.04,
-        "theta_settle_after_jump_s": 0.08, "sigma0_final_error_pct": -1.8,
-        "lock_fraction": 0.0, "peak_slip": 0.35, "cycles": 3000, "late_commands": 0,
-        "missing_commands": 0, "fallback_cycles": int(fallback.sum()),
+        "scenario": "synthetic",
+        "mode": "lockstep",
+        "strategy": strategy,
+        "seed": 1,
+        "interface": "udp_multicast",
+        "channel": "ff15::1",
+        "aborted": None,
+        "stopping_distance_m": 44.5 + (strategy == "locked") * 8,
+        "stopping_time_s": 2.9,
+        "vx_error_rms_mps": 0.05,
+        "vx_error_max_mps": 0.1,
+        "theta_settle_s": 0.04,
+        "theta_settle_after_jump_s": 0.08,
+        "sigma0_final_error_pct": -1.8,
+        "lock_fraction": 0.0,
+        "peak_slip": 0.35,
+        "cycles": 3000,
+        "late_commands": 0,
+        "missing_commands": 0,
+        "fallback_cycles": int(fallback.sum()),
         "scenario_definition": {"theta_steps": [{"t_s": jump_s, "theta": 4.0}]},
     }
     (run_dir / "summary.json").write_text(json.dumps(summary), encoding="utf-8")
@@ -170,8 +197,14 @@ def test_report_writers_copy_the_summaries(tmp_path):
             r.figures = plots.write_figures(d)
         results.append(r)
     meta = report.ReportMeta(
-        "2024-01-01T00:00:00", "lockstep", "udp_multicast test", "", report.software_versions(),
-        "abs-bench report", None, report.loop_health(results),
+        "2024-01-01T00:00:00",
+        "lockstep",
+        "udp_multicast test",
+        "",
+        report.software_versions(),
+        "abs-bench report",
+        None,
+        report.loop_health(results),
     )
     overlay = plots.write_overlay({r.strategy: r.run_dir for r in results}, tmp_path / "ov.png")
     report.write_results_csv(results, tmp_path / "results.csv")
@@ -179,7 +212,9 @@ def test_report_writers_copy_the_summaries(tmp_path):
     report.write_html(results, meta, {"synthetic": overlay}, tmp_path / "report.html")
     rows = read_results(tmp_path / "results.csv")
     assert [(r["scenario"], r["strategy"]) for r in rows] == [
-        ("synthetic", "ukf"), ("synthetic", "oracle"), ("synthetic", "locked")
+        ("synthetic", "ukf"),
+        ("synthetic", "oracle"),
+        ("synthetic", "locked"),
     ]
     for row, r in zip(rows, results, strict=True):
         for m in report.METRICS:
@@ -198,7 +233,10 @@ def test_report_writers_copy_the_summaries(tmp_path):
 def test_report_rejects_an_unknown_scenario_before_running(tmp_path):
     proc = subprocess.run(
         [*report_cmd(), "--scenario", "no_such_road", "--out", str(tmp_path / "r")],
-        capture_output=True, text=True, timeout=60, check=False,
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
     )
     assert proc.returncode == 1
     assert "error: unknown scenario 'no_such_road'" in proc.stderr
@@ -246,9 +284,15 @@ def module_udp_port() -> int:
 def subset_report(tmp_path_factory, module_udp_port) -> tuple[Path, str]:
     out = tmp_path_factory.mktemp("report")
     args = [
-        *report_cmd(), *(x for s in SUBSET for x in ("--scenario", s)), "--out", str(out),
-        "--interface", "udp_multicast", "--ignore-can-config",
-        "--bus-option", f"port={module_udp_port}",
+        *report_cmd(),
+        *(x for s in SUBSET for x in ("--scenario", s)),
+        "--out",
+        str(out),
+        "--interface",
+        "udp_multicast",
+        "--ignore-can-config",
+        "--bus-option",
+        f"port={module_udp_port}",
     ]
     proc = subprocess.run(args, capture_output=True, text=True, timeout=900, check=False)
     assert proc.returncode == 0, proc.stdout + proc.stderr
@@ -313,8 +357,15 @@ def test_report_html_is_self_contained(subset_report):
         assert f'id="{s}"' in doc
     # per scenario: the overlay and the UKF run's left and right pages
     assert doc.count("<img ") == 3 * len(SUBSET)
-    for needle in ("python-can", "cantools", "numpy", "filterpy", "Python", "udp_multicast",
-                   "mode lockstep"):
+    for needle in (
+        "python-can",
+        "cantools",
+        "numpy",
+        "filterpy",
+        "Python",
+        "udp_multicast",
+        "mode lockstep",
+    ):
         assert needle in doc, needle
 
 

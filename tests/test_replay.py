@@ -25,6 +25,8 @@ from cli_helpers import abs_bench, run_cli, sil
 from abs_bench import dbc
 from abs_bench import replay as rp
 from abs_bench.bus import UDP_DEFAULT_GROUP
+from abs_bench.cli.format import format_report
+from abs_bench.cli.replay import ecu_session_factory
 from abs_bench.codec import Codec
 from abs_bench.errors import FrameDecodeError
 from abs_bench.params import ControllerParams
@@ -51,6 +53,12 @@ def run(tmp_path_factory: pytest.TempPathFactory) -> Path:
     summary = sil(out, port, "--scenario", "high_mu", "--duration", "0.6")
     assert summary["cycles"] > 500
     return out
+
+
+def _replay(trace: Path, **kw) -> rp.ReplayResult:
+    """``replay`` against the ECU as ``abs-bench replay`` builds it, unless a test injects one."""
+    kw.setdefault("session_factory", ecu_session_factory())
+    return rp.replay(trace, **kw)
 
 
 def _report(out: Path) -> dict:
@@ -110,9 +118,13 @@ def _kp_changed(kp: float) -> rp.SessionFactory:
     def make(codec: Codec, strategy: str) -> EcuSession:
         s = EcuSession(codec, strategy)
         op = s.core.op
-        s.core = EcuCore(strategy, observer=op,
-                         controller=ControllerParams(Kp_Nms_per_rad=kp, dt_s=op.dt_s),
-                         quantisation_var=quantisation_var(codec), torque_lsb=s.core.torque_lsb)
+        s.core = EcuCore(
+            strategy,
+            observer=op,
+            controller=ControllerParams(Kp_Nms_per_rad=kp, dt_s=op.dt_s),
+            quantisation_var=quantisation_var(codec),
+            torque_lsb=s.core.torque_lsb,
+        )
         return s
 
     return make
@@ -120,7 +132,7 @@ def _kp_changed(kp: float) -> rp.SessionFactory:
 
 def test_a_changed_controller_gain_is_found(run: Path, tmp_path: Path) -> None:
     assert ControllerParams().Kp_Nms_per_rad != -150.0
-    res = rp.replay(run / "trace.log", session_factory=_kp_changed(-150.0))
+    res = _replay(run / "trace.log", session_factory=_kp_changed(-150.0))
     assert res.diverged
     c = res.report["comparison"]
     fd = c["first_divergence"]
@@ -133,12 +145,13 @@ def test_a_changed_controller_gain_is_found(run: Path, tmp_path: Path) -> None:
     assert c["max_abs_diff"]["BrakeCmd_Torque"]["max_abs_diff"] >= 1.0
     assert c["max_abs_diff"]["BrakeCmd_EchoCounter"]["max_abs_diff"] == 0
     assert c["missing_in_replay"] == c["extra_in_replay"] == 0
-    text = rp.format_report(res.report)
+    text = format_report(res.report)
     assert "result: DIVERGED" in text
     assert f"first divergence: t = {fd['t_s']:.3f} s" in text and "BrakeCmd_Torque" in text
     # the same ECU build, injected the same way, is bit-exact: the factory is not the cause
-    assert not rp.replay(run / "trace.log", session_factory=_kp_changed(
-        ControllerParams().Kp_Nms_per_rad)).diverged
+    assert not _replay(
+        run / "trace.log", session_factory=_kp_changed(ControllerParams().Kp_Nms_per_rad)
+    ).diverged
 
 
 def _with_one_torque_changed(src: Path, dst: Path, by: float) -> tuple[int, float]:
@@ -156,8 +169,9 @@ def _with_one_torque_changed(src: Path, dst: Path, by: float) -> tuple[int, floa
     new = codec.encode(dbc.BRAKE_CMD, s, counter=d.counter)
     head, _, tail = lines[i].partition(cmd_id)
     rest = tail.split(maxsplit=1)
-    lines[i] = head + cmd_id + bytes(new.data).hex().upper() + (
-        " " + rest[1] if len(rest) > 1 else "\n")
+    lines[i] = (
+        head + cmd_id + bytes(new.data).hex().upper() + (" " + rest[1] if len(rest) > 1 else "\n")
+    )
     dst.write_text("".join(lines))
     return i + 1, old
 
@@ -176,8 +190,10 @@ def test_exit_status_and_tolerance(run: Path, tmp_path: Path) -> None:
         proc = run_cli("replay", str(trace), "--out", str(tmp_path / "b"), *tol)
         assert proc.returncode == 0, proc.stdout + proc.stderr
         assert "result: WITHIN TOLERANCE" in proc.stdout
-    assert "BrakeCmd_Counter" in _report(tmp_path / "b")["comparison"]["tolerance"][
-        "discrete_signals_exact"]
+    assert (
+        "BrakeCmd_Counter"
+        in _report(tmp_path / "b")["comparison"]["tolerance"]["discrete_signals_exact"]
+    )
     assert f"{rp.EXIT_DIVERGED} they differ" in run_cli("replay", "--help").stdout
     assert "unknown signal" in _error_line(run_cli("replay", str(trace), "--tolerance", "Nope=1"))
 
@@ -204,7 +220,7 @@ def test_a_candump_rewrite_of_the_run_replays_bit_exact(run: Path, tmp_path: Pat
     """Another writer and another order: candump's timestamp order, not the plant's."""
     frames = list(can.LogReader(str(run / "trace.log")))
     _make_fixtures().write_candump(frames, tmp_path / "candump.log")
-    res = rp.replay(tmp_path / "candump.log")
+    res = _replay(tmp_path / "candump.log")
     _assert_identical(res.report["comparison"], _cycles(run))
 
 
@@ -217,7 +233,8 @@ def test_asc_and_blf_round_trips(run: Path, tmp_path: Path, suffix: str) -> None
             w.on_message_received(m)
     back = list(can.LogReader(str(path)))
     assert [(m.arbitration_id, bytes(m.data)) for m in back] == [
-        (m.arbitration_id, bytes(m.data)) for m in frames]
+        (m.arbitration_id, bytes(m.data)) for m in frames
+    ]
     # ASC keeps 1 us relative to its first frame, BLF absolute ns; the lockstep ECU runs on
     # the counters, so neither matters to the commands
     # (ASC's writer moves a timestamp older than its predecessor up to it: those are skipped)
@@ -232,19 +249,26 @@ def test_asc_and_blf_round_trips(run: Path, tmp_path: Path, suffix: str) -> None
     _assert_identical(_report(tmp_path / "rp")["comparison"], _cycles(run))
 
 
-@pytest.mark.skipif(shutil.which("log2asc") is None,
-                    reason="log2asc not installed: apt-get install -y can-utils")
+@pytest.mark.skipif(
+    shutil.which("log2asc") is None, reason="log2asc not installed: apt-get install -y can-utils"
+)
 def test_log2asc_accepts_the_run_trace(run: Path, tmp_path: Path) -> None:
     """can-utils reads the bench's candump file; its ASC then replays bit-exact as well."""
     asc = tmp_path / "log2asc.asc"
-    proc = subprocess.run(["log2asc", "-I", str(run / "trace.log"), "-O", str(asc), "vcan0"],
-                          capture_output=True, text=True, timeout=60, check=False)
+    proc = subprocess.run(
+        ["log2asc", "-I", str(run / "trace.log"), "-O", str(asc), "vcan0"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+    )
     assert proc.returncode == 0 and not proc.stderr.strip(), proc.stderr
     ours = list(can.LogReader(str(run / "trace.log")))
     theirs = list(can.ASCReader(str(asc)))
     assert [(m.arbitration_id, bytes(m.data), m.is_rx) for m in theirs] == [
-        (m.arbitration_id, bytes(m.data), m.is_rx) for m in ours]
-    res = rp.replay(asc)
+        (m.arbitration_id, bytes(m.data), m.is_rx) for m in ours
+    ]
+    res = _replay(asc)
     _assert_identical(res.report["comparison"], _cycles(run))
 
 
@@ -258,7 +282,7 @@ def _garble(src: Path, dst: Path, kind: str) -> int:
     elif kind == "garbage":
         lines[n - 1] = "(1797248301.1x2) vcan0 1Z0#zz\n"
     elif kind == "cut_timestamp":
-        lines = lines[:n - 1] + ["(17972483\n"] + lines[n - 1:]
+        lines = lines[: n - 1] + ["(17972483\n"] + lines[n - 1 :]
     elif kind == "truncated_end":  # a crash mid-write: the last line lacks bytes and newline
         n = len(lines)
         lines[-1] = lines[-1][: lines[-1].index("#") + 5]
@@ -273,7 +297,7 @@ def test_a_garbled_line_is_a_clear_error_naming_it(run: Path, tmp_path: Path, ki
     line = _error_line(run_cli("replay", str(bad), "--out", str(tmp_path / "rp")))
     assert line.startswith(f"error: {bad}:{n}: "), line
     with pytest.raises(FrameDecodeError, match=rf":{n}: "):
-        rp.replay(bad)
+        _replay(bad)
 
 
 def test_other_bad_inputs_are_one_line_errors(tmp_path: Path) -> None:
@@ -298,8 +322,13 @@ class _Listener:
     """A second node on the bus that records every frame, as a bench's candump would."""
 
     def __init__(self, port: int) -> None:
-        self.bus = can.Bus(interface="udp_multicast", channel=UDP_DEFAULT_GROUP, port=port,
-                           hop_limit=0, ignore_config=True)
+        self.bus = can.Bus(
+            interface="udp_multicast",
+            channel=UDP_DEFAULT_GROUP,
+            port=port,
+            hop_limit=0,
+            ignore_config=True,
+        )
         self.frames: list[can.Message] = []
         self._stop = threading.Event()
         self._t = threading.Thread(target=self._run, name="abs-bench-test-listener")
@@ -320,23 +349,32 @@ class _Listener:
 def _plant_frames(path: Path) -> list[tuple[int, bytes]]:
     codec = Codec()
     plant = {s.frame_id for s in codec.specs.values() if "Plant" in (s.msg.senders or [])}
-    return [(m.arbitration_id, bytes(m.data)) for m in can.LogReader(str(path))
-            if m.arbitration_id in plant]
+    return [
+        (m.arbitration_id, bytes(m.data))
+        for m in can.LogReader(str(path))
+        if m.arbitration_id in plant
+    ]
 
 
 def _bus(port: int) -> list[str]:
-    return ["--interface", "udp_multicast", "--ignore-can-config", "--bus-option",
-            f"port={port}"]
+    return ["--interface", "udp_multicast", "--ignore-can-config", "--bus-option", f"port={port}"]
 
 
-def test_onto_bus_reproduces_the_frames_in_order(run: Path, tmp_path: Path,
-                                                 udp_port: int) -> None:
+def test_onto_bus_reproduces_the_frames_in_order(run: Path, tmp_path: Path, udp_port: int) -> None:
     short = tmp_path / "short.log"
     short.write_text("".join((run / "trace.log").read_text().splitlines(keepends=True)[:600]))
     listener = _Listener(udp_port)
     try:
-        proc = run_cli("replay", str(short), "--onto-bus", "--out", str(tmp_path / "rp"),
-                       "--linger", "0.3", *_bus(udp_port))
+        proc = run_cli(
+            "replay",
+            str(short),
+            "--onto-bus",
+            "--out",
+            str(tmp_path / "rp"),
+            "--linger",
+            "0.3",
+            *_bus(udp_port),
+        )
     finally:
         listener.close()
     assert proc.returncode == 0, proc.stdout + proc.stderr
@@ -353,15 +391,24 @@ def test_onto_bus_reproduces_the_frames_in_order(run: Path, tmp_path: Path,
     assert r["comparison"] is None  # no ECU on this bus
 
 
-def test_onto_bus_maps_interfaces_like_canplayer(run: Path, tmp_path: Path,
-                                                 udp_port: int) -> None:
+def test_onto_bus_maps_interfaces_like_canplayer(run: Path, tmp_path: Path, udp_port: int) -> None:
     lines = (run / "trace.log").read_text().splitlines(keepends=True)[:200]
     two = tmp_path / "two.log"  # the same traffic seen on a second interface
     two.write_text("".join(ln + ln.replace(" vcan0 ", " vcan1 ") for ln in lines))
     listener = _Listener(udp_port)
     try:
-        proc = run_cli("replay", str(two), "--onto-bus", "--map", f"{UDP_DEFAULT_GROUP}=vcan1",
-                       "--out", str(tmp_path / "rp"), "--linger", "0.2", *_bus(udp_port))
+        proc = run_cli(
+            "replay",
+            str(two),
+            "--onto-bus",
+            "--map",
+            f"{UDP_DEFAULT_GROUP}=vcan1",
+            "--out",
+            str(tmp_path / "rp"),
+            "--linger",
+            "0.2",
+            *_bus(udp_port),
+        )
     finally:
         listener.close()
     assert proc.returncode == 0, proc.stdout + proc.stderr
@@ -371,26 +418,46 @@ def test_onto_bus_maps_interfaces_like_canplayer(run: Path, tmp_path: Path,
     assert r["routes"] == {"vcan1": f"udp_multicast {UDP_DEFAULT_GROUP}"}
     assert len(listener.frames) == n
     # canplayer's order is <write-if>=<log-if>; the other way round names no trace interface
-    err = _error_line(run_cli("replay", str(two), "--onto-bus", "--map", "vcan1=can0",
-                              "--out", str(tmp_path / "rp2"), *_bus(udp_port)))
+    err = _error_line(
+        run_cli(
+            "replay",
+            str(two),
+            "--onto-bus",
+            "--map",
+            "vcan1=can0",
+            "--out",
+            str(tmp_path / "rp2"),
+            *_bus(udp_port),
+        )
+    )
     assert "no interface 'can0'" in err and "vcan0, vcan1" in err
 
 
 @pytest.mark.slow
-def test_onto_bus_drives_a_live_ecu_to_the_recorded_answers(run: Path, tmp_path: Path,
-                                                            udp_port: int) -> None:
+def test_onto_bus_drives_a_live_ecu_to_the_recorded_answers(
+    run: Path, tmp_path: Path, udp_port: int
+) -> None:
     """Recorded plant traffic on a bus, a real ECU process answering: bit-exact in lockstep."""
     log = tmp_path / "ecu.log"
     with open(log, "w") as f:
-        ecu = subprocess.Popen([abs_bench(), "ecu", "--max-runs", "1", *_bus(udp_port)],
-                               stdout=f, stderr=subprocess.STDOUT)
+        ecu = subprocess.Popen(
+            [abs_bench(), "ecu", "--max-runs", "1", *_bus(udp_port)],
+            stdout=f,
+            stderr=subprocess.STDOUT,
+        )
     try:
         t_end = time.monotonic() + 60
         while "waiting for the plant" not in log.read_text():
             assert ecu.poll() is None and time.monotonic() < t_end, log.read_text()
             time.sleep(0.05)
-        proc = run_cli("replay", str(run / "trace.log"), "--onto-bus", "--out",
-                       str(tmp_path / "rp"), *_bus(udp_port))
+        proc = run_cli(
+            "replay",
+            str(run / "trace.log"),
+            "--onto-bus",
+            "--out",
+            str(tmp_path / "rp"),
+            *_bus(udp_port),
+        )
         assert ecu.wait(timeout=30) == 0, log.read_text()
     finally:
         if ecu.poll() is None:

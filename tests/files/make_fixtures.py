@@ -45,9 +45,22 @@ def main() -> int:
         run = Path(tmp) / "run"
         exe = Path(sys.executable).parent / "abs-bench"
         subprocess.run(
-            [str(exe), "sil", "--mode", "lockstep", "--scenario", "high_mu", "--out", str(run),
-             "--interface", "udp_multicast", "--ignore-can-config", "--bus-option",
-             f"port={a.port}", "--quiet"],
+            [
+                str(exe),
+                "sil",
+                "--mode",
+                "lockstep",
+                "--scenario",
+                "high_mu",
+                "--out",
+                str(run),
+                "--interface",
+                "udp_multicast",
+                "--ignore-can-config",
+                "--bus-option",
+                f"port={a.port}",
+                "--quiet",
+            ],
             check=True,
         )
         frames = list(can.LogReader(str(run / "trace.log")))

@@ -1,20 +1,19 @@
-"""``abs-bench report``: every scenario x strategy through the real two-process loop, one report.
+"""The study behind ``abs-bench report``: every scenario x strategy through the real loop.
 
 Each run is the ``sil`` subcommand in a child process, exactly as a user would start it, so the
 report judges the same code path as a single run. Every number comes from the runs'
 ``summary.json`` files and is never recomputed here: ``results.csv`` holds them unrounded,
 ``report.md`` and the self-contained ``report.html`` (figures embedded as data URIs, inline CSS,
-no external resources) show them rounded. The module registers its own subparser, cantools style.
+no external resources) show them rounded. This is the library; its command line is
+``abs_bench.cli.report`` (``python -m abs_bench.report`` runs it too).
 """
 
 from __future__ import annotations
 
-import argparse
 import base64
 import contextlib
 import csv
 import dataclasses
-import datetime as _dt
 import html
 import importlib.metadata
 import json
@@ -31,12 +30,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from . import scenario as scn_mod
-from .bus import BusConfig, resolve
-from .dbc import STRATEGIES
-from .errors import ConfigError
+from .. import scenario as scn_mod
+from ..bus import BusConfig
+from ..dbc import STRATEGIES
+from ..errors import ConfigError
 
-MODES = ("realtime", "lockstep")
 SCENARIOS = tuple(scn_mod.BUILTIN)
 
 
@@ -103,45 +101,6 @@ class ReportMeta:
     loop: str = ""
 
 
-# ---------------------------------------------------------------------------- parser
-def add_subparser(subparsers: Any) -> argparse.ArgumentParser:
-    """Register ``report`` on the CLI's subparsers (cantools' one-module-per-subcommand)."""
-    from .cli import _add_bus_args
-
-    sp: argparse.ArgumentParser = subparsers.add_parser(
-        "report",
-        help="run scenarios x strategies over the bus and write report.html/.md/results.csv",
-        description="Run every given scenario with every given strategy through `sil` (plant "
-        "and ECU as two processes on one bus) and write a self-contained report.html, "
-        "report.md and results.csv into --out.",
-    )
-    sp.add_argument(
-        "--scenario",
-        action="append",
-        metavar="NAME",
-        help="built-in name or TOML file (repeatable; default: all six built-ins)",
-    )
-    sp.add_argument(
-        "--strategy",
-        action="append",
-        choices=STRATEGIES,
-        help="repeatable; default: all four (ukf, oracle, locked, vref)",
-    )
-    sp.add_argument("--mode", choices=MODES, default="lockstep", help="default lockstep")
-    sp.add_argument("--out", help="report folder (default: runs/report-<stamp>)")
-    sp.add_argument("--seed", type=int, help="override every scenario's noise seed")
-    sp.add_argument("--no-plots", action="store_true", help="numbers only, no figures")
-    sp.add_argument(
-        "--run-timeout",
-        type=float,
-        default=RUN_TIMEOUT_S,
-        help=f"seconds one run may take before it is stopped ({RUN_TIMEOUT_S:.0f})",
-    )
-    _add_bus_args(sp)
-    sp.set_defaults(func=cmd_report)
-    return sp
-
-
 # ---------------------------------------------------------------------------- running
 def _port_for(cfg: BusConfig, i: int) -> tuple[BusConfig, int | None]:
     """A fresh udp port per run, so a run never hears the frames of a previous one."""
@@ -155,8 +114,21 @@ def _sil_argv(
     scenario: str, strategy: str, mode: str, run_dir: Path, cfg: BusConfig, seed: int | None
 ) -> list[str]:
     argv = [
-        sys.executable, "-m", "abs_bench.cli", "sil", "--mode", mode, "--scenario", scenario,
-        "--strategy", strategy, "--out", str(run_dir), "--quiet", "--no-plots", *cfg.to_argv(),
+        sys.executable,
+        "-m",
+        "abs_bench.cli",
+        "sil",
+        "--mode",
+        mode,
+        "--scenario",
+        scenario,
+        "--strategy",
+        strategy,
+        "--out",
+        str(run_dir),
+        "--quiet",
+        "--no-plots",
+        *cfg.to_argv(),
     ]  # the report draws the figures itself, once the numbers are in
     if seed is not None:
         argv += ["--seed", str(seed)]
@@ -179,7 +151,10 @@ def _run_one(r: RunResult, argv: list[str], timeout_s: float) -> None:
         log_f.write(("$ " + shlex.join(argv) + "\n").encode())
         log_f.flush()
         proc = subprocess.Popen(
-            argv, stdout=log_f, stderr=subprocess.STDOUT, start_new_session=True,
+            argv,
+            stdout=log_f,
+            stderr=subprocess.STDOUT,
+            start_new_session=True,
             env=dict(os.environ, PYTHONUNBUFFERED="1"),
         )
         try:
@@ -212,7 +187,7 @@ def _run_one(r: RunResult, argv: list[str], timeout_s: float) -> None:
             r.error = f"sil exited with {rc} (see {r.run_dir}/sil.log)"
 
 
-def _fmt_wall(s: float) -> str:
+def fmt_wall(s: float) -> str:
     return f"{s:.0f} s" if s < 90 else f"{s / 60:.1f} min"
 
 
@@ -244,7 +219,7 @@ def run_all(
             print(" interrupted", file=stream, flush=True)
             break
         if plots and r.summary is not None and (r.run_dir / "truth.csv").exists():
-            from .plots import write_figures
+            from ..plots import write_figures
 
             try:
                 r.figures = write_figures(r.run_dir)
@@ -253,7 +228,7 @@ def run_all(
         results.append(r)
         done = time.monotonic() - t_start
         left = done / (i + 1) * (len(jobs) - i - 1)
-        eta = f", about {_fmt_wall(left)} left" if left > 0 else ""
+        eta = f", about {fmt_wall(left)} left" if left > 0 else ""
         if r.error is None:
             d = r.value("stopping_distance_m")
             t = r.value("stopping_time_s")
@@ -309,23 +284,40 @@ def _csv_value(v: Any) -> str:
 def write_results_csv(results: Sequence[RunResult], path: Path) -> Path:
     """One row per run, the metrics unrounded as in summary.json; ratios on the UKF rows."""
     header = [
-        "scenario", "strategy", "mode", "seed", "interface", "channel", "port",
-        *(m.key for m in METRICS), *LOOP_KEYS,
-        *(f"ratio_to_oracle_{m.key}" for m in METRICS), "run_dir", "error",
+        "scenario",
+        "strategy",
+        "mode",
+        "seed",
+        "interface",
+        "channel",
+        "port",
+        *(m.key for m in METRICS),
+        *LOOP_KEYS,
+        *(f"ratio_to_oracle_{m.key}" for m in METRICS),
+        "run_dir",
+        "error",
     ]
     with open(path, "w", newline="", encoding="utf-8") as f:
         w = csv.writer(f, lineterminator="\n")
         w.writerow(header)
         for r in results:
             rat = ratios(results, r.scenario) if r.strategy == "ukf" else {}
-            w.writerow([
-                r.scenario, r.strategy, r.value("mode"), r.value("seed"), r.value("interface"),
-                r.value("channel"), _csv_value(r.port),
-                *(_csv_value(r.value(m.key)) for m in METRICS),
-                *(_csv_value(r.value(k)) for k in LOOP_KEYS),
-                *(_csv_value(rat.get(m.key)) for m in METRICS),
-                str(r.run_dir), r.error or r.figure_error or "",
-            ])
+            w.writerow(
+                [
+                    r.scenario,
+                    r.strategy,
+                    r.value("mode"),
+                    r.value("seed"),
+                    r.value("interface"),
+                    r.value("channel"),
+                    _csv_value(r.port),
+                    *(_csv_value(r.value(m.key)) for m in METRICS),
+                    *(_csv_value(r.value(k)) for k in LOOP_KEYS),
+                    *(_csv_value(rat.get(m.key)) for m in METRICS),
+                    str(r.run_dir),
+                    r.error or r.figure_error or "",
+                ]
+            )
     return path
 
 
@@ -380,7 +372,7 @@ def _md_table(head: list[str], rows: list[list[str]]) -> str:
     return "\n".join(lines)
 
 
-def _failures(results: Sequence[RunResult]) -> list[str]:
+def failures(results: Sequence[RunResult]) -> list[str]:
     return [
         f"{r.scenario} {r.strategy}: {r.error or r.figure_error}"
         for r in results
@@ -420,7 +412,7 @@ def write_markdown(results: Sequence[RunResult], meta: ReportMeta, path: Path) -
     parts += ["## Stopping distance [m]", "", _md_table(*_overview_rows(results)), ""]
     for s in scenarios:
         parts += [f"## {s}", "", _md_table(*_scenario_rows(results, s)), ""]
-    fails = _failures(results)
+    fails = failures(results)
     if fails:
         parts += ["## Failed runs", "", *(f"- {f}" for f in fails), ""]
     path.write_text("\n".join(parts), encoding="utf-8")
@@ -478,7 +470,7 @@ def write_html(
         "them unrounded. Ratios are the UKF's value divided by the oracle's (same controller, "
         "fed the true v_x and theta).</p>"
     )
-    fails = _failures(results)
+    fails = failures(results)
     if fails:
         body.append('<p class="fail">Failed runs: ' + e("; ".join(fails)) + "</p>")
     for s in scenarios:
@@ -517,7 +509,7 @@ def software_versions() -> dict[str, str]:
     return out
 
 
-def _validate(scenarios: Sequence[str]) -> None:
+def validate(scenarios: Sequence[str]) -> None:
     for s in scenarios:
         scn_mod.load(s)  # raises ConfigError naming the scenario, before any run starts
     stems = [Path(s).stem for s in scenarios]
@@ -525,106 +517,19 @@ def _validate(scenarios: Sequence[str]) -> None:
         raise ConfigError("two --scenario values share a name; their run folders would collide")
 
 
-def cmd_report(a: argparse.Namespace) -> int:
-    """Run, then write results.csv, report.md and report.html; exit 1 if any run failed."""
-    from .cli import _bus_config
-
-    scenarios = list(dict.fromkeys(a.scenario or SCENARIOS))
-    strategies = list(dict.fromkeys(a.strategy or STRATEGIES))
-    _validate(scenarios)
-    cfg = _bus_config(a)
-    resolved = resolve(cfg)  # fail early on a bad bus, and say which one it is
-    stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
-    out = Path(a.out) if a.out else Path("runs") / f"report-{stamp}"
-    out.mkdir(parents=True, exist_ok=True)
-    n = len(scenarios) * len(strategies)
-    port_note = ""
-    if "port" in cfg.options:
-        port_note = f"; a fresh port per run: {cfg.options['port']}..{cfg.options['port'] + n - 1}"
-    print(f"report: {resolved.describe()}{port_note}", file=sys.stderr, flush=True)
-    print(
-        f"report: {n} run{'s' * (n != 1)} ({len(scenarios)} scenario"
-        f"{'s' * (len(scenarios) != 1)} x {len(strategies)} strateg"
-        f"{'ies' if len(strategies) != 1 else 'y'}), "
-        f"mode {a.mode}, into {out}",
-        file=sys.stderr,
-        flush=True,
-    )
-    t0 = time.monotonic()
-    results = run_all(
-        scenarios, strategies, a.mode, cfg, out, a.seed, not a.no_plots, a.run_timeout
-    )
-    interrupted = len(results) < n
-    overlays: dict[str, Path] = {}
-    if not a.no_plots:
-        from .plots import write_overlay
-
-        for s in scenarios:
-            runs = {
-                r.strategy: r.run_dir for r in results if r.scenario == s and r.ok
-            }
-            if runs:
-                overlays[s] = write_overlay(runs, out / f"overlay_{Path(s).stem}.png")
-    # the runs' own summaries say which bus they used; name it only if it differs from ours
-    used = sorted({f"{r.value('interface')} {r.value('channel')}" for r in results if r.summary})
-    if used == [f"{resolved.interface} {resolved.channel}"]:
-        used = []
-    meta = ReportMeta(
-        created=_dt.datetime.now().isoformat(timespec="seconds"),
-        mode=a.mode,
-        bus=resolved.describe().removeprefix("bus: ") + port_note,
-        interfaces=", ".join(used),
-        versions=software_versions(),
-        command="abs-bench report " + shlex.join(_argv_echo(a)),
-        seed=a.seed,
-        loop=loop_health(results) + (f"; INTERRUPTED after {len(results)} of {n} runs"
-                                      if interrupted else ""),
-    )
-    write_results_csv(results, out / "results.csv")
-    write_markdown(results, meta, out / "report.md")
-    write_html(results, meta, overlays, out / "report.html")
-    print(f"report: {out / 'report.html'}, report.md, results.csv", flush=True)
-    done = len(results)
-    took = _fmt_wall(time.monotonic() - t0)
-    print(f"report: {done} run{'s' * (done != 1)} in {took}", flush=True)
-    fails = _failures(results)
-    for f in fails:
-        print(f"error: {f}", file=sys.stderr)
-    if interrupted:
-        print(f"interrupted: the report holds {len(results)} of {n} runs", file=sys.stderr)
-        return 130
-    return 1 if fails else 0
-
-
-def _argv_echo(a: argparse.Namespace) -> list[str]:
-    """The options this report was made with, for its header (reproducibility)."""
-    argv: list[str] = []
-    for s in a.scenario or []:
-        argv += ["--scenario", s]
-    for st in a.strategy or []:
-        argv += ["--strategy", st]
-    argv += ["--mode", a.mode]
-    if a.seed is not None:
-        argv += ["--seed", str(a.seed)]
-    if a.no_plots:
-        argv += ["--no-plots"]
-    return argv + _bus_argv(a)
-
-
-def _bus_argv(a: argparse.Namespace) -> list[str]:
-    from .cli import _bus_config
-
-    return _bus_config(a).to_argv()
-
-
-def main(argv: list[str] | None = None) -> int:
-    """``python -m abs_bench.report``: the same as ``abs-bench report``."""
-    from .cli import main as cli_main
-
-    return cli_main(["report", *(sys.argv[1:] if argv is None else argv)])
-
-
-__all__ = ["RunResult", "add_subparser", "cmd_report", "run_all", "write_results_csv"]
-
-if __name__ == "__main__":
-    sys.exit(main())
+__all__ = [
+    "METRICS",
+    "SCENARIOS",
+    "STRATEGIES",
+    "ReportMeta",
+    "RunResult",
+    "failures",
+    "fmt_wall",
+    "loop_health",
+    "run_all",
+    "software_versions",
+    "validate",
+    "write_html",
+    "write_markdown",
+    "write_results_csv",
+]

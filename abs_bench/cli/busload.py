@@ -1,0 +1,21 @@
+"""``abs-bench busload``: the bus load the DBC implies."""
+
+from __future__ import annotations
+
+import argparse
+from typing import Any
+
+from ..dbc import STRATEGIES, predicted_bus_load
+
+
+def add_subparser(subparsers: Any) -> None:
+    sp = subparsers.add_parser("busload", help="print the bus load the DBC implies")
+    sp.add_argument("-b", "--bitrate", type=int, default=500_000)
+    sp.add_argument("--strategy", choices=STRATEGIES, default="ukf")
+    sp.set_defaults(func=cmd_busload)
+
+
+def cmd_busload(a: argparse.Namespace) -> int:
+    load = predicted_bus_load(bitrate=a.bitrate, strategy=a.strategy)
+    print(load.table())
+    return 0

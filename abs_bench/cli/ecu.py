@@ -1,0 +1,48 @@
+"""``abs-bench ecu``: the ECU application, serving one manoeuvre after another."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+from ..bus import open_bus
+from ..codec import Codec
+from ..dbc import STRATEGIES
+from ._common import add_bus_args, add_fault_args, add_resolved_args, resolved_bus, side_faults
+
+
+def add_subparser(subparsers: Any) -> None:
+    sp = subparsers.add_parser("ecu", help="run the ECU application until stopped")
+    sp.add_argument("--strategy", choices=STRATEGIES, default="ukf", help="default ukf")
+    sp.add_argument("--max-runs", type=int, help="exit after this many manoeuvres")
+    sp.add_argument("--report", help="write each run's ECU report (JSON) to this file")
+    add_fault_args(sp)
+    add_bus_args(sp)
+    add_resolved_args(sp)
+    sp.set_defaults(func=cmd_ecu)
+
+
+def cmd_ecu(a: argparse.Namespace) -> int:
+    from ecu_app.node import EcuNode, install_signal_handlers  # not needed for --help or sil
+
+    codec = Codec()
+    faults = side_faults(a.fault, codec, "ECU")
+    resolved = resolved_bus(a)
+    bus = open_bus(resolved)
+    try:
+        node = EcuNode(
+            bus,
+            resolved,
+            strategy=a.strategy,
+            codec=codec,
+            max_runs=a.max_runs,
+            report_path=Path(a.report) if a.report else None,
+            faults=faults,
+            timeout_factor=a.timeout_factor,
+        )
+        install_signal_handlers(node)
+        node.serve()
+    finally:
+        bus.shutdown()
+    return 0

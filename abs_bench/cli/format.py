@@ -1,0 +1,202 @@
+"""Every text the CLI prints about a run: the summary, the timing table, the replay report."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from ..replay import COMPARED
+
+
+# ---------------------------------------------------------------------------- run summary
+def format_summary(s: dict[str, Any], out: Path) -> str:
+    def f(key: str, unit: str = "", fmt: str = ".3f") -> str:
+        v = s.get(key)
+        return "n/a" if v is None else f"{v:{fmt}}{unit}"
+
+    lines = [
+        f"run: {s['scenario']}  strategy {s.get('strategy')}  mode {s['mode']}  "
+        f"bus {s['interface']} {s['channel']}",
+        f"  stopping distance {f('stopping_distance_m', ' m', '.2f')}  "
+        f"time {f('stopping_time_s', ' s', '.3f')}",
+        f"  v_x error rms {f('vx_error_rms_mps', ' m/s', '.3f')}  "
+        f"max {f('vx_error_max_mps', ' m/s', '.3f')}",
+        f"  theta settle {f('theta_settle_s', ' s', '.3f')}  "
+        f"after jump {f('theta_settle_after_jump_s', ' s', '.3f')}  "
+        f"sigma0 final error {f('sigma0_final_error_pct', ' %', '.1f')}",
+        f"  lock fraction {f('lock_fraction', '', '.4f')}  peak slip {f('peak_slip', '', '.3f')}",
+        f"  cycles {s['cycles']}  late/missing commands {s['late_commands']}/"
+        f"{s.get('missing_commands')}  realtime factor {f('realtime_factor', 'x', '.2f')}",
+        f"  run folder: {out}",
+    ]
+    if s.get("aborted"):
+        lines.append(f"  ABORTED: {s['aborted']}")
+    lines += format_timing(s)
+    return "\n".join(lines)
+
+
+def _us(d: dict[str, Any] | None, key: str) -> str:
+    v = (d or {}).get(key)
+    return "   n/a" if v is None else f"{v:6.0f}"
+
+
+def format_timing(s: dict[str, Any]) -> list[str]:
+    """The readable timing and supervision table printed at the end of a run."""
+    tm = s.get("timing") or {}
+    plant, ecu = tm.get("plant") or {}, tm.get("ecu") or {}
+    lines = _latency_rows(plant, ecu)
+    lines += _bus_load_rows(tm)
+    lines += _supervision_rows(plant, ecu)
+    fs = ecu.get("failsafe_events") or []
+    fb = plant.get("fallback_events") or []
+    if fs or fb:
+        lines.append(f"  ECU fail-safe events {len(fs)}; plant driver-fallback events {len(fb)}")
+    if ecu.get("killed"):
+        lines.append("  the ECU process was killed (fault injection)")
+    return lines
+
+
+def _latency_rows(plant: dict[str, Any], ecu: dict[str, Any]) -> list[str]:
+    lines = ["timing:                    p50 us   p99 us  p99.9 us   max us   count"]
+    for label, d in (
+        ("  plant RTT sensor->cmd", plant.get("rtt_us")),
+        ("  ECU compute per cycle", ecu.get("compute_us")),
+    ):
+        if d:
+            lines.append(
+                f"{label:26s}{_us(d, 'p50_us')}   {_us(d, 'p99_us')}   "
+                f"{_us(d, 'p999_us')}   {_us(d, 'max_us')}  {d.get('count', 0):6d}"
+            )
+    lines.append(
+        f"  deadline misses: plant {plant.get('deadline_misses')} "
+        f"(late {plant.get('late')}, missing {plant.get('missing')}), "
+        f"ECU over 1 ms {ecu.get('deadline_misses')}"
+    )
+    return lines
+
+
+def _bus_load_rows(tm: dict[str, Any]) -> list[str]:
+    bl = tm.get("bus_load") or {}
+    if not bl:
+        return []
+    meas = bl.get("measured_pct")
+    return [
+        f"  bus load: predicted {bl.get('predicted_pct', 0):.1f} %, measured "
+        f"{'n/a' if meas is None else f'{meas:.1f} %'} "
+        f"({tm.get('bus_load_time_base')} time)"
+    ]
+
+
+def _supervision_rows(plant: dict[str, Any], ecu: dict[str, Any]) -> list[str]:
+    lines = ["supervision:               ok  crc  repeat  lost  seq  dlc  range  timeouts"]
+    sup = dict(plant.get("supervision") or {})
+    sup.update(ecu.get("supervision") or {})
+    for name, m in sup.items():
+        c = m.get("counts", {})
+        lines.append(
+            f"  {name:22s}{c.get('ok', 0):6d} {c.get('wrong_crc', 0):4d} "
+            f"{c.get('repeated', 0):7d} {m.get('lost_frames', 0):5d} "
+            f"{c.get('wrong_sequence', 0):4d} {c.get('wrong_dlc', 0):4d} "
+            f"{c.get('out_of_range', 0):6d} {len(m.get('timeouts', [])):9d}"
+        )
+    return lines
+
+
+# ---------------------------------------------------------------------------- replay report
+def format_report(r: dict[str, Any]) -> str:
+    """The readable report.txt (and what the command prints)."""
+    c = r.get("comparison") or {}
+    label = "answers" if r.get("mode") == "onto-bus" else "replay"
+    lines = [f"replay: {r['trace']} ({r['format']}), {r['frames_read']} frames"]
+    if r.get("mode") == "regression":
+        lines.append(
+            f"  ECU: strategy {r['strategy']} ({r['strategy_source']}), timeout factor "
+            f"{r['timeout_factor']:g}, in process, no bus"
+        )
+        runs = (
+            ", ".join(
+                f"{x['run_id']} ({'lockstep' if x['lockstep'] else 'real time'}"
+                f", {x['cycles']} cycles)"
+                for x in r["runs"]
+            )
+            or "none"
+        )
+        lines.append(f"  fed {r['plant_frames_fed']} plant-side frames; runs: {runs}")
+    else:
+        lines += _format_onto_bus(r)
+    for n in r.get("notes", []):
+        lines.append(f"  note: {n}")
+    if r.get("frames_not_matching_dbc"):
+        lines.append(
+            f"  frames not matching the DBC (fed as they are): "
+            f"{r['frames_not_matching_dbc']}, first: "
+            f"{r['frames_not_matching_dbc_examples'][0]}"
+        )
+    if c:
+        rec, new = c["recorded_frames"], c["replayed_frames"]
+        lines.append(
+            "  ECU frames  "
+            + "; ".join(
+                f"{n}: recorded {rec[n]}, {label} {new[n]}, compared {c['compared'].get(n, 0)}"
+                for n in COMPARED
+            )
+        )
+        lines.append(
+            f"  identical frames {c['identical_frames']} of {c['compared_total']}; "
+            f"missing in the {label} {c['missing_in_replay']}, "
+            f"extra in the {label} {c['extra_in_replay']}; recorded CRC errors "
+            f"{c['recorded_crc_errors']}"
+        )
+        verdict = c["verdict"].upper() + (" (bit-exact)" if c["verdict"] == "identical" else "")
+        lines.append(f"  result: {verdict}")
+        fd = c.get("first_divergence")
+        if fd:
+            if fd["kind"] == "value":
+                lines.append(
+                    f"  first divergence: t = {fd['t_s']:.3f} s (run {fd['run']}, cycle "
+                    f"{fd['cycle']}) {fd['message']}.{fd['signal']}: recorded {fd['recorded']:g}, "
+                    f"{label} {fd['replayed']:g} (tolerance {fd['tolerance']:g}; {fd['where']})"
+                )
+            else:
+                lines.append(
+                    f"  first divergence: t = {fd['t_s']:.3f} s (run {fd['run']}, cycle "
+                    f"{fd['cycle']}) {fd['message']} {fd['kind']} ({fd['where']})"
+                )
+        if c["max_abs_diff"]:
+            lines.append(
+                "  largest difference per signal:       max |diff|   at t [s]  tolerance  exceeded"
+            )
+            for sig, w in c["max_abs_diff"].items():
+                lines.append(
+                    f"    {sig:32s} {w['max_abs_diff']:10.6g} {w['t_s']:10.3f} "
+                    f"{w['tolerance']:10.6g} {w['exceeded']:9d}"
+                )
+        for sig, why in c["excluded_signals"].items():
+            lines.append(f"  not compared: {sig}: {why}")
+    for p in r.get("written", []):
+        lines.append(f"  wrote {p}")
+    return "\n".join(lines)
+
+
+def _format_onto_bus(r: dict[str, Any]) -> list[str]:
+    t = r["timing_error_us"]
+
+    def us(k: str) -> str:
+        v = t.get(k)
+        return "n/a" if v is None else f"{v:.0f}"
+
+    lines = [
+        f"  sent {r['frames_sent']} plant-side frames on "
+        + "; ".join(f"{k} -> {v}" for k, v in r["routes"].items()),
+        f"  skipped: unmapped interfaces {r['skipped_unmapped'] or 0}, non-plant frames "
+        f"{r['non_plant_frames']}",
+        f"  send timing error (actual - intended, us): min {us('min_us')}, p50 "
+        f"{us('p50_us')}, p99 {us('p99_us')}, p99.9 {us('p999_us')}, max {us('max_us')} "
+        f"over {t['count']} frames",
+        f"  answers received {r['answers_received']} "
+        f"({', '.join(f'{k} {v}' for k, v in r['answers_by_message'].items()) or 'none'});"
+        f" own/plant-side frames heard and not recorded {r['plant_side_frames_heard']}",
+    ]
+    if not r.get("comparison"):
+        lines.append("  no ECU answered with ABS_BrakeCmd/ABS_EcuEstimate: nothing compared")
+    return lines

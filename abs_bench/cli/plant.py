@@ -1,0 +1,67 @@
+"""``abs-bench plant``: the plant emulator for one manoeuvre."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import Any
+
+from ..bus import open_bus
+from ..codec import Codec
+from ._common import (
+    add_bus_args,
+    add_fault_args,
+    add_resolved_args,
+    add_scenario_args,
+    default_out,
+    figures,
+    load_scenario,
+    resolved_bus,
+    side_faults,
+)
+from .format import format_summary
+
+
+def add_subparser(subparsers: Any) -> None:
+    sp = subparsers.add_parser("plant", help="run the plant emulator for one manoeuvre")
+    add_scenario_args(sp)
+    add_fault_args(sp)
+    add_bus_args(sp)
+    add_resolved_args(sp, scenario=True)
+    sp.set_defaults(func=cmd_plant)
+
+
+def cmd_plant(a: argparse.Namespace) -> int:
+    from plant_emulator.node import PlantNode, PlantOptions  # not needed for --help or sil
+
+    scn = load_scenario(a)
+    codec = Codec()
+    faults = side_faults(a.fault, codec, "Plant")
+    resolved = resolved_bus(a)
+    out = Path(a.out) if a.out else default_out(scn.name)
+    print(f"plant: {resolved.describe()}", file=sys.stderr, flush=True)
+    bus = open_bus(resolved)
+    try:
+        node = PlantNode(
+            bus,
+            resolved,
+            scn,
+            out,
+            PlantOptions(
+                mode=a.mode,
+                wait_ecu_s=a.wait_ecu,
+                progress=not a.quiet,
+                timeout_factor=a.timeout_factor,
+                extra_logs=tuple(Path(x) for x in a.log),
+            ),
+            codec=codec,
+            faults=faults,
+        )
+        summary = node.run()
+    finally:
+        bus.shutdown()
+    if not a.no_table:
+        figures(out, a.no_plots)
+        print(format_summary(summary, out))
+    return 0 if summary.get("aborted") is None else 1
