@@ -109,19 +109,7 @@ def format_report(r: dict[str, Any]) -> str:
     label = "answers" if r.get("mode") == "onto-bus" else "replay"
     lines = [f"replay: {r['trace']} ({r['format']}), {r['frames_read']} frames"]
     if r.get("mode") == "regression":
-        lines.append(
-            f"  ECU: strategy {r['strategy']} ({r['strategy_source']}), timeout factor "
-            f"{r['timeout_factor']:g}, in process, no bus"
-        )
-        runs = (
-            ", ".join(
-                f"{x['run_id']} ({'lockstep' if x['lockstep'] else 'real time'}"
-                f", {x['cycles']} cycles)"
-                for x in r["runs"]
-            )
-            or "none"
-        )
-        lines.append(f"  fed {r['plant_frames_fed']} plant-side frames; runs: {runs}")
+        lines += _format_regression(r)
     else:
         lines += _format_onto_bus(r)
     for n in r.get("notes", []):
@@ -133,49 +121,70 @@ def format_report(r: dict[str, Any]) -> str:
             f"{r['frames_not_matching_dbc_examples'][0]}"
         )
     if c:
-        rec, new = c["recorded_frames"], c["replayed_frames"]
-        lines.append(
-            "  ECU frames  "
-            + "; ".join(
-                f"{n}: recorded {rec[n]}, {label} {new[n]}, compared {c['compared'].get(n, 0)}"
-                for n in COMPARED
-            )
-        )
-        lines.append(
-            f"  identical frames {c['identical_frames']} of {c['compared_total']}; "
-            f"missing in the {label} {c['missing_in_replay']}, "
-            f"extra in the {label} {c['extra_in_replay']}; recorded CRC errors "
-            f"{c['recorded_crc_errors']}"
-        )
-        verdict = c["verdict"].upper() + (" (bit-exact)" if c["verdict"] == "identical" else "")
-        lines.append(f"  result: {verdict}")
-        fd = c.get("first_divergence")
-        if fd:
-            if fd["kind"] == "value":
-                lines.append(
-                    f"  first divergence: t = {fd['t_s']:.3f} s (run {fd['run']}, cycle "
-                    f"{fd['cycle']}) {fd['message']}.{fd['signal']}: recorded {fd['recorded']:g}, "
-                    f"{label} {fd['replayed']:g} (tolerance {fd['tolerance']:g}; {fd['where']})"
-                )
-            else:
-                lines.append(
-                    f"  first divergence: t = {fd['t_s']:.3f} s (run {fd['run']}, cycle "
-                    f"{fd['cycle']}) {fd['message']} {fd['kind']} ({fd['where']})"
-                )
-        if c["max_abs_diff"]:
-            lines.append(
-                "  largest difference per signal:       max |diff|   at t [s]  tolerance  exceeded"
-            )
-            for sig, w in c["max_abs_diff"].items():
-                lines.append(
-                    f"    {sig:32s} {w['max_abs_diff']:10.6g} {w['t_s']:10.3f} "
-                    f"{w['tolerance']:10.6g} {w['exceeded']:9d}"
-                )
-        for sig, why in c["excluded_signals"].items():
-            lines.append(f"  not compared: {sig}: {why}")
+        lines += _format_comparison(c, label)
     for p in r.get("written", []):
         lines.append(f"  wrote {p}")
     return "\n".join(lines)
+
+
+def _format_regression(r: dict[str, Any]) -> list[str]:
+    runs = (
+        ", ".join(
+            f"{x['run_id']} ({'lockstep' if x['lockstep'] else 'real time'}, {x['cycles']} cycles)"
+            for x in r["runs"]
+        )
+        or "none"
+    )
+    return [
+        f"  ECU: strategy {r['strategy']} ({r['strategy_source']}), timeout factor "
+        f"{r['timeout_factor']:g}, in process, no bus",
+        f"  fed {r['plant_frames_fed']} plant-side frames; runs: {runs}",
+    ]
+
+
+def _format_comparison(c: dict[str, Any], label: str) -> list[str]:
+    rec, new = c["recorded_frames"], c["replayed_frames"]
+    lines = [
+        "  ECU frames  "
+        + "; ".join(
+            f"{n}: recorded {rec[n]}, {label} {new[n]}, compared {c['compared'].get(n, 0)}"
+            for n in COMPARED
+        ),
+        f"  identical frames {c['identical_frames']} of {c['compared_total']}; "
+        f"missing in the {label} {c['missing_in_replay']}, "
+        f"extra in the {label} {c['extra_in_replay']}; recorded CRC errors "
+        f"{c['recorded_crc_errors']}",
+    ]
+    verdict = c["verdict"].upper() + (" (bit-exact)" if c["verdict"] == "identical" else "")
+    lines.append(f"  result: {verdict}")
+    fd = c.get("first_divergence")
+    if fd:
+        lines.append(_format_divergence(fd, label))
+    if c["max_abs_diff"]:
+        lines.append(
+            "  largest difference per signal:       max |diff|   at t [s]  tolerance  exceeded"
+        )
+        for sig, w in c["max_abs_diff"].items():
+            lines.append(
+                f"    {sig:32s} {w['max_abs_diff']:10.6g} {w['t_s']:10.3f} "
+                f"{w['tolerance']:10.6g} {w['exceeded']:9d}"
+            )
+    for sig, why in c["excluded_signals"].items():
+        lines.append(f"  not compared: {sig}: {why}")
+    return lines
+
+
+def _format_divergence(fd: dict[str, Any], label: str) -> str:
+    if fd["kind"] == "value":
+        return (
+            f"  first divergence: t = {fd['t_s']:.3f} s (run {fd['run']}, cycle "
+            f"{fd['cycle']}) {fd['message']}.{fd['signal']}: recorded {fd['recorded']:g}, "
+            f"{label} {fd['replayed']:g} (tolerance {fd['tolerance']:g}; {fd['where']})"
+        )
+    return (
+        f"  first divergence: t = {fd['t_s']:.3f} s (run {fd['run']}, cycle "
+        f"{fd['cycle']}) {fd['message']} {fd['kind']} ({fd['where']})"
+    )
 
 
 def _format_onto_bus(r: dict[str, Any]) -> list[str]:

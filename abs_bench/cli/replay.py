@@ -83,6 +83,12 @@ def add_subparser(subparsers: Any) -> None:
         default=3.0,
         help="the ECU's receive timeout factor; use the recording's (default 3)",
     )
+    _add_onto_bus_args(p)
+    add_bus_args(p)
+    p.set_defaults(func=cmd_replay)
+
+
+def _add_onto_bus_args(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("onto a bus")
     g.add_argument(
         "--onto-bus",
@@ -111,8 +117,6 @@ def add_subparser(subparsers: Any) -> None:
         default=60.0,
         help="shorten gaps longer than this many seconds (default 60)",
     )
-    add_bus_args(p)
-    p.set_defaults(func=cmd_replay)
 
 
 def _default_out(trace: Path) -> Path:
