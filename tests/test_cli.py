@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 
@@ -24,7 +25,7 @@ def test_help_lists_subcommands():
         assert sub in proc.stdout
 
 
-@pytest.mark.parametrize("module", ["plant_emulator", "ecu_app"])
+@pytest.mark.parametrize("module", ["plant_emulator", "ecu_app", "abs_bench.report"])
 def test_python_m_entry_points_run_the_same_code(module):
     proc = subprocess.run(
         [sys.executable, "-m", module, "--help"], capture_output=True, text=True, check=False
@@ -133,6 +134,15 @@ def test_sil_prints_summary_and_writes_run_folder(tmp_path, udp_port):
         assert col in header
     first = (out / "trace.log").read_text().splitlines()[0]
     assert first.startswith("(") and ") vcan0 " in first
+    # the bus is resolved once: both children open and describe the bus sil described
+    sil_bus = next(ln for ln in proc.stderr.splitlines() if ln.startswith("sil: bus: "))
+    bus = sil_bus.removeprefix("sil: ")
+    assert f"plant: {bus}" in proc.stderr
+    assert f"ecu: {bus};" in (out / "ecu.log").read_text()
+    # the ECU's report is merged into the plant's summary once, by sil
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["timing"]["ecu"]["strategy"] == "ukf"
+    assert summary["timing"]["ecu"]["compute_us"]["count"] > 0
 
 
 def test_plant_and_ecu_by_hand_serve_two_runs_in_either_order(tmp_path, udp_port):

@@ -245,7 +245,7 @@ def test_report_rejects_an_unknown_scenario_before_running(tmp_path):
 
 def test_report_is_a_subcommand_of_abs_bench():
     proc = run_cli("report", "--help", timeout=60)
-    assert proc.returncode == 0, "cli.build_parser must call abs_bench.report.add_subparser(sub)"
+    assert proc.returncode == 0, "abs_bench.cli.build_parser must register abs_bench.cli.report"
     for opt in ("--scenario", "--strategy", "--mode", "--out", "--no-plots", "--bus-option"):
         assert opt in proc.stdout
 
