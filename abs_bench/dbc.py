@@ -170,6 +170,3 @@ def predicted_bus_load(
             )
         )
     return BusLoad(bitrate, strategy, tuple(rows))
-
-
-STRATEGIES = ("ukf", "oracle", "locked", "vref")  # TEMP-MERGE: moved to protocol

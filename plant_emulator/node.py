@@ -295,7 +295,3 @@ class PlantNode:
             }
         )
         return res
-
-
-write_summary = rundir.write_summary  # TEMP-MERGE: the CLI moves to rundir
-EST_COLUMNS = rundir.EST_COLUMNS  # TEMP-MERGE

@@ -19,9 +19,9 @@ from ..bus import BusConfig, ResolvedBus, parse_bus_option, resolve
 from ..codec import Codec
 from ..errors import ConfigError
 from ..faults import FaultInjector, FaultSpec
+from ..protocol import MODES
 
 # TODO(lead): moves to abs_bench/protocol.py; the only definition until then
-MODES = ("realtime", "lockstep")
 
 
 # ---------------------------------------------------------------------------- bus

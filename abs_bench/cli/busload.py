@@ -5,7 +5,8 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-from ..dbc import STRATEGIES, predicted_bus_load
+from ..dbc import predicted_bus_load
+from ..protocol import STRATEGIES
 
 
 def add_subparser(subparsers: Any) -> None:

@@ -8,7 +8,7 @@ from typing import Any
 
 from ..bus import open_bus
 from ..codec import Codec
-from ..dbc import STRATEGIES
+from ..protocol import STRATEGIES
 from ._common import add_bus_args, add_fault_args, add_resolved_args, resolved_bus, side_faults
 
 

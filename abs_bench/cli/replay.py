@@ -15,8 +15,8 @@ from typing import Any
 from .. import dbc
 from ..bus import open_bus, resolve
 from ..codec import Codec
-from ..dbc import STRATEGIES
 from ..errors import ConfigError
+from ..protocol import STRATEGIES
 from ..replay import (
     EXIT_DIVERGED,
     BusTarget,

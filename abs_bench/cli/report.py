@@ -16,8 +16,8 @@ from typing import Any
 
 from .. import report as rep
 from ..bus import BusConfig, ResolvedBus, resolve
-from ..dbc import STRATEGIES
-from ._common import MODES, add_bus_args, bus_config
+from ..protocol import MODES, STRATEGIES
+from ._common import add_bus_args, bus_config
 
 
 def add_subparser(subparsers: Any) -> argparse.ArgumentParser:

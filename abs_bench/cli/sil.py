@@ -20,9 +20,9 @@ from typing import Any
 from .. import rundir
 from ..bus import ResolvedBus
 from ..codec import Codec
-from ..dbc import STRATEGIES
 from ..errors import AbsBenchError
 from ..faults import FaultSpec
+from ..protocol import STRATEGIES
 from ..scenario import Scenario
 from ._common import (
     add_bus_args,

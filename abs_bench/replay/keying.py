@@ -16,6 +16,7 @@ import can
 from .. import dbc
 from ..codec import Codec
 from ..errors import FrameDecodeError
+from ..protocol import BenchState
 
 #: The ECU messages compared. ``ABS_EcuStatus`` is left out: the ECU node sends it on a 100 ms
 #: wall-clock timer, so its count and position in a trace say nothing about the ECU build.
@@ -82,10 +83,14 @@ class CycleTracker:
             self.handshake_seen = True
             st, rid = int(s["BenchCtrl_State"]), int(s["BenchCtrl_RunId"])
             cur = self.runs[-1] if self.runs else None
-            if st == 1 and (cur is None or cur.ended or rid != cur.run_id):
+            if st == BenchState.WAITING_FOR_ECU and (cur is None or cur.ended or rid != cur.run_id):
                 self.runs.append(RunInfo(rid, bool(s["BenchCtrl_Lockstep"])))
                 self.u = None
-            elif st in (3, 4) and cur is not None and rid == cur.run_id:
+            elif (
+                st in (BenchState.FINISHED, BenchState.ABORTED)
+                and cur is not None
+                and rid == cur.run_id
+            ):
                 cur.ended = True
             return
         if msg.arbitration_id not in self._sensor_ids:

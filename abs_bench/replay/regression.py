@@ -26,6 +26,7 @@ import can
 from .. import dbc
 from ..codec import Codec
 from ..errors import FrameDecodeError
+from ..protocol import strategy_of
 from ..trace import TraceReader
 from .compare import Tolerance, compare
 from .keying import COMPARED, CycleTracker, FrameStream, sides
@@ -71,7 +72,7 @@ def detect_strategy(path: Path, codec: Codec) -> str | None:
                 idx = int(codec.decode(msg).signals["EcuStatus_Strategy"])
             except FrameDecodeError:
                 continue
-            return dbc.STRATEGIES[idx] if idx < len(dbc.STRATEGIES) else None
+            return strategy_of(idx)
     return None
 
 

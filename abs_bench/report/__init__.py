@@ -10,7 +10,7 @@ no external resources) show them rounded. This is the library; its command line 
 
 from __future__ import annotations
 
-from ..dbc import STRATEGIES
+from ..protocol import STRATEGIES
 from .page import write_html
 from .runs import (
     LOOP_KEYS,
