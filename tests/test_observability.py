@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import importlib.util
 import json
 import math
 from collections.abc import Callable
@@ -27,26 +26,14 @@ from abs_bench.rundir import COLUMNS, EST_COLUMNS
 from abs_bench.scenario import Scenario
 from plant_emulator.core import PlantCore
 
-ROOT = Path(__file__).resolve().parent.parent
 V_X = ob.STATE_NAMES.index("v_x")
 THETA = ob.STATE_NAMES.index("theta")
 SIGMA0 = ob.STATE_NAMES.index("sigma0")
 
 
 def _cli_module() -> ModuleType:
-    """``abs_bench.cli.observability``; loaded from its file while ``abs_bench.cli`` is a module.
-
-    Until the CLI package lands, ``abs_bench/cli.py`` shadows the folder ``abs_bench/cli/``.
-    """
-    try:
-        return importlib.import_module("abs_bench.cli.observability")
-    except ImportError:
-        path = ROOT / "abs_bench" / "cli" / "observability.py"
-        spec = importlib.util.spec_from_file_location("_abs_bench_cli_observability", path)
-        assert spec is not None and spec.loader is not None
-        mod = importlib.util.module_from_spec(spec)
-        spec.loader.exec_module(mod)
-        return mod
+    """The subcommand module (registered in ``abs_bench.cli`` by the lead at merge)."""
+    return importlib.import_module("abs_bench.cli.observability")
 
 
 # ---------------------------------------------------------------------------- helpers
