@@ -18,11 +18,11 @@ from collections.abc import Sequence
 
 from .. import __version__
 from ..errors import AbsBenchError
-from . import busload, ecu, plant, replay, report, sil
+from . import busload, ecu, observability, plant, replay, report, sil
 
 log = logging.getLogger(__name__)
 
-SUBCOMMANDS = (plant, ecu, sil, busload, report, replay)
+SUBCOMMANDS = (plant, ecu, sil, busload, report, replay, observability)
 
 
 def build_parser() -> argparse.ArgumentParser:

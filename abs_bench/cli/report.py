@@ -51,6 +51,11 @@ def add_subparser(subparsers: Any) -> argparse.ArgumentParser:
         default=rep.RUN_TIMEOUT_S,
         help=f"seconds one run may take before it is stopped ({rep.RUN_TIMEOUT_S:.0f})",
     )
+    sp.add_argument(
+        "--observability",
+        action="store_true",
+        help="analyse the observability of every ukf run; a table in observability.md",
+    )
     add_bus_args(sp)
     sp.set_defaults(func=cmd_report)
     return sp
@@ -143,6 +148,8 @@ def cmd_report(a: argparse.Namespace) -> int:
     rep.write_markdown(results, meta, out / "report.md")
     rep.write_html(results, meta, overlays, out / "report.html")
     print(f"report: {out / 'report.html'}, report.md, results.csv", flush=True)
+    if a.observability:
+        _observability(results, out, plot=not a.no_plots)
     took = rep.fmt_wall(time.monotonic() - t0)
     print(f"report: {_plural(len(results), 'run')} in {took}", flush=True)
     fails = rep.failures(results)
@@ -152,6 +159,24 @@ def cmd_report(a: argparse.Namespace) -> int:
         print(f"interrupted: the report holds {len(results)} of {n} runs", file=sys.stderr)
         return 130
     return 1 if fails else 0
+
+
+def _observability(results: list[rep.RunResult], out: Path, plot: bool) -> None:
+    """Per ukf run: the analysis in its run folder; over all: ``observability.md``."""
+    from .. import observability as obs
+
+    entries: dict[str, dict[str, object]] = {}
+    for r in results:
+        if r.ok and r.strategy == "ukf":
+            res = obs.analyse_run(r.run_dir)
+            obs.write_outputs(r.run_dir, res, plot=plot)
+            entries[Path(r.scenario).stem] = obs.summary_entry(res)
+    path = out / "observability.md"
+    path.write_text(
+        "# Observability along the ukf runs\n\n" + obs.table_markdown(entries) + "\n",
+        encoding="utf-8",
+    )
+    print(f"report: {path}", flush=True)
 
 
 def _argv_echo(a: argparse.Namespace) -> list[str]:
@@ -166,4 +191,6 @@ def _argv_echo(a: argparse.Namespace) -> list[str]:
         argv += ["--seed", str(a.seed)]
     if a.no_plots:
         argv += ["--no-plots"]
+    if a.observability:
+        argv += ["--observability"]
     return argv + bus_config(a).to_argv()

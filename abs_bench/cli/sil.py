@@ -48,6 +48,12 @@ def add_subparser(subparsers: Any) -> None:
     add_fault_args(sp)
     sp.add_argument("--strategy", choices=STRATEGIES, default="ukf", help="default ukf")
     add_bus_args(sp)
+    sp.add_argument(
+        "--observability",
+        action="store_true",
+        help="after the run, analyse where the observer can know v_x (observability.csv, "
+        "fig_observability.png, an entry in summary.json)",
+    )
     sp.set_defaults(func=cmd_sil)
 
 
@@ -160,5 +166,10 @@ def cmd_sil(a: argparse.Namespace) -> int:
     )
     rundir.write_summary(p.out, summary)
     figures(p.out, a.no_plots)
+    if a.observability:
+        from .. import observability as obs
+
+        obs.write_outputs(p.out, obs.analyse_run(p.out), plot=not a.no_plots)
+        summary = rundir.read_summary(p.out)
     print(format_summary(summary, p.out))
     return rc
