@@ -27,10 +27,10 @@ from typing import Any, TextIO
 
 import pandas as pd
 
+import abs_bench.campaign.task as task_mod
 from abs_bench.errors import ConfigError
 from abs_bench.rundir import write_json_atomic
 
-from . import task as task_mod
 from .spec import CampaignSpec, load
 
 CAMPAIGN_JSON = "campaign.json"
