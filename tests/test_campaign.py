@@ -7,7 +7,6 @@ Manoeuvres are short stops from a low speed, so each run is a fraction of a seco
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import json
 import os
 import signal
@@ -210,7 +209,7 @@ def test_a_failing_sample_is_an_error_row(tmp_path: Path, client: Any) -> None:
     assert len(df) == 6
     for row in df.itertuples():
         if share[row.run] == 1.0:
-            assert "ABS_PlantTruth" in row.error and "ConfigError" in row.error
+            assert "ABS_PlantTruth" in row.error and "DataError" in row.error
         else:
             assert row.error is None or pd.isna(row.error)
             assert row.stopping_distance_m > 0
@@ -257,17 +256,9 @@ def test_a_killed_worker_costs_only_its_task(tmp_path: Path) -> None:
 
 
 # ---------------------------------------------------------------------------- the command
-def _cli_module() -> Any:
-    path = ROOT / "abs_bench" / "cli" / "campaign.py"
-    mod_spec = importlib.util.spec_from_file_location("abs_bench_cli_campaign", path)
-    assert mod_spec is not None and mod_spec.loader is not None
-    mod = importlib.util.module_from_spec(mod_spec)
-    mod_spec.loader.exec_module(mod)
-    return mod
-
-
 def test_command_against_a_running_scheduler(tmp_path: Path, client: Any, capsys: Any) -> None:
-    cli = _cli_module()
+    from abs_bench.cli import campaign as cli
+
     p = argparse.ArgumentParser(prog="abs-bench")
     cli.add_subparser(p.add_subparsers(dest="command"))
     path = short(tmp_path, "cmd", runs=2)

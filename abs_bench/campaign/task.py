@@ -167,9 +167,11 @@ def _run_bus(task: dict[str, Any]) -> dict[str, Any]:
 
 def warm_up() -> float:
     """Load the compiled kernels and the DBC on a worker, before its first run; seconds."""
+    from abs_bench import kernels
     from ecu_app.core import EcuCore
 
     t0 = time.perf_counter()
     _codec()
+    kernels.warm_up()
     EcuCore.warm_up()
     return time.perf_counter() - t0
