@@ -13,6 +13,7 @@ becomes an error row like any run that raises.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import logging
 import os
 import platform
@@ -28,7 +29,7 @@ from typing import Any, TextIO
 import pandas as pd
 
 import abs_bench.campaign.task as task_mod
-from abs_bench.errors import ConfigError
+from abs_bench.errors import AbsBenchError, ConfigError
 from abs_bench.rundir import write_json_atomic
 
 from .spec import CampaignSpec, load
@@ -281,10 +282,13 @@ def run(
     if not isinstance(spec, CampaignSpec):
         spec = load(spec)
     opt = options or Options(progress=False)
-    for k, v in kw.items():
-        if not hasattr(opt, k):
-            raise ConfigError(f"campaign.run: unknown option {k!r}")
-        setattr(opt, k, Path(v) if k in ("out", "keep_runs") and v is not None else v)
+    unknown = sorted(set(kw) - {f.name for f in dataclasses.fields(Options)})
+    if unknown:
+        raise ConfigError(f"campaign.run: unknown option(s) {', '.join(unknown)}")
+    for k in ("out", "keep_runs"):
+        if kw.get(k) is not None:
+            kw[k] = Path(kw[k])
+    opt = dataclasses.replace(opt, **kw)  # the caller's Options stay as they were
     if opt.loop not in task_mod.LOOPS:
         raise ConfigError(f"--loop must be one of {', '.join(task_mod.LOOPS)}, got {opt.loop!r}")
     if opt.loop == "inprocess":
@@ -363,7 +367,7 @@ def _write_meta(
 def _execute(
     client: Any, todo: list[dict[str, Any]], store: ResultStore, opt: Options, total: int
 ) -> None:
-    from distributed import as_completed
+    from distributed import KilledWorker, as_completed
 
     with contextlib.suppress(Exception):  # a worker without the kernels cached compiles here
         client.run(task_mod.warm_up)
@@ -379,8 +383,15 @@ def _execute(
             t = by_key[fut.key]
             try:
                 rec = fut.result()
-            except Exception as e:  # noqa: BLE001 - KilledWorker, a lost scheduler, ...
+            except KilledWorker as e:  # the task took down every worker it was given
                 rec = _error_record(t, e)
+            except Exception as e:
+                # run_task never raises for its run: this is the cluster failing (scheduler
+                # lost, task cancelled). Nothing is recorded for it, so a rerun resumes it.
+                raise AbsBenchError(
+                    f"the Dask cluster failed ({type(e).__name__}: {e}); finished runs are "
+                    "kept, rerun the same command to resume"
+                ) from e
             fut.release()
             store.add(rec)
             finished += 1
