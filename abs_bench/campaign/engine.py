@@ -422,6 +422,7 @@ def _record_execution(
     recs = [r for r in got if r is not None and r.get("compute_s") is not None]
     n_workers = meta["sessions"][-1].get("cluster", {}).get("workers") or 1
     compute = sum(float(r["compute_s"]) for r in recs)
+    cpu = sum(float(r.get("cpu_s") or 0.0) for r in recs)
     sim = sum(float(r.get("cycles") or 0) for r in recs) * 1e-3
     meta["sessions"][-1]["execution"] = {
         "runs": len(recs),
@@ -433,5 +434,7 @@ def _record_execution(
             round((wall_s * n_workers - compute) / len(recs), 5) if recs else None
         ),
         "realtime_factor_per_worker": round(sim / compute, 3) if compute > 0 else None,
+        "cpu_s_sum": round(cpu, 3),
+        "realtime_factor_per_worker_cpu": round(sim / cpu, 3) if cpu > 0 else None,
     }
     write_json_atomic(p, meta)

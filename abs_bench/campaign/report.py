@@ -8,6 +8,7 @@ file that ``abs-bench sil --scenario worst/03.toml`` runs again.
 from __future__ import annotations
 
 import html
+import itertools
 import math
 from pathlib import Path
 from typing import Any
@@ -24,6 +25,7 @@ FIG_RATIO = "fig_ratio_hist.png"
 FIG_THETA = "fig_distance_vs_theta.png"
 FIG_VX = "fig_vx_error_vs_params.png"
 N_WORST = 10
+MARKERS = ("o", "x", "^", "s", "+")  # overlapping strategies stay apart
 REFERENCE = "oracle"
 QUANTITIES = (
     ("stopping_distance_m", "stopping distance [m]"),
@@ -139,9 +141,11 @@ def write_figures(out: Path, spec: CampaignSpec, df: pd.DataFrame) -> list[Path]
     plt.close(fig)
 
     fig, ax = plt.subplots(figsize=(6.4, 4.0))
-    for s in strategies:
+    for s, marker in zip(strategies, itertools.cycle(MARKERS), strict=False):
         g = ok[ok["strategy"] == s]
-        ax.scatter(g["plant.theta"], g["stopping_distance_m"], s=8, alpha=0.6, label=s)
+        ax.scatter(
+            g["plant.theta"], g["stopping_distance_m"], s=14, alpha=0.7, label=s, marker=marker
+        )
     ax.set_xlabel("theta (road parameter; 1 dry asphalt, 4 ice)")
     ax.set_ylabel("stopping distance [m]")
     ax.set_title(f"{spec.name}: stopping distance against theta")
@@ -156,9 +160,9 @@ def write_figures(out: Path, spec: CampaignSpec, df: pd.DataFrame) -> list[Path]
     nrow = math.ceil(len(params) / ncol)
     fig, axes = plt.subplots(nrow, ncol, figsize=(4.2 * ncol, 3.2 * nrow), squeeze=False)
     for ax, p in zip(axes.flat, params, strict=False):
-        for s in strategies:
+        for s, marker in zip(strategies, itertools.cycle(MARKERS), strict=False):
             g = ok[ok["strategy"] == s]
-            ax.scatter(g[p], g["vx_error_rms_mps"], s=6, alpha=0.6, label=s)
+            ax.scatter(g[p], g["vx_error_rms_mps"], s=10, alpha=0.6, label=s, marker=marker)
         ax.set_xlabel(p)
         ax.set_ylabel("v_x error rms [m/s]")
         ax.xaxis.set_major_locator(MaxNLocator(5))

@@ -64,7 +64,7 @@ def task_key(run: int, strategy: str) -> str:
 def run_task(task: dict[str, Any]) -> dict[str, Any]:
     """Run one (sample, strategy); never raises for the run itself (an error row instead)."""
     t_start = time.time()
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     rec: dict[str, Any] = {
         "run": task["run"],
         "strategy": task["strategy"],
@@ -91,6 +91,7 @@ def run_task(task: dict[str, Any]) -> dict[str, Any]:
         if not isinstance(e, AbsBenchError):
             rec["error"] += " | " + traceback.format_exc(limit=3).splitlines()[-1]
     rec["compute_s"] = time.perf_counter() - t0
+    rec["cpu_s"] = time.process_time() - c0  # beside the wall time: the machine may be shared
     rec["t_start"] = t_start
     rec["t_end"] = time.time()
     rec["worker"] = f"{socket.gethostname()}:{os.getpid()}"
