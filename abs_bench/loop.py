@@ -188,9 +188,13 @@ class InProcessLoop:
         rows: list[tuple[Any, ...]] = truth.rows if truth is not None else []
         t_wall = time.time()
         t0 = time.perf_counter()
+        aborted: str | None = None
         try:
             self._handshake()
             self._manoeuvre(rows if truth is None else truth)
+        except Exception as e:
+            aborted = f"{type(e).__name__}: {e}"
+            raise
         finally:
             wall_s = time.perf_counter() - t0
             self.plant.running = False
@@ -199,6 +203,8 @@ class InProcessLoop:
                 truth.close()
             if self.trace is not None:
                 self.trace.close()
+            if out is not None and aborted is not None:  # the folder says how far it got
+                rundir.write_summary(out, self._summary(rows, wall_s, t_wall, aborted))
         summary = self._summary(rows, wall_s, t_wall)
         if out is not None:
             rundir.write_summary(out, summary)
@@ -230,7 +236,13 @@ class InProcessLoop:
         self._plant_read(until_answered=False)
 
     # ------------------------------------------------------------------ summary
-    def _summary(self, rows: list[tuple[Any, ...]], wall_s: float, t_wall: float) -> dict[str, Any]:
+    def _summary(
+        self,
+        rows: list[tuple[Any, ...]],
+        wall_s: float,
+        t_wall: float,
+        aborted: str | None = None,
+    ) -> dict[str, Any]:
         """The plant node's summary, merged with the ECU's report as ``sil`` merges it.
 
         DUPLICATE of ``PlantNode._summary`` (minus the bus fields): to be replaced by a shared
@@ -248,7 +260,7 @@ class InProcessLoop:
             "bitrate": BITRATE,
             "seed": scn.seed,
             "run_id": s.run_id,
-            "aborted": None,
+            "aborted": aborted,
         }
         res.update(
             rundir.run_metrics(

@@ -205,14 +205,24 @@ def test_a_failing_sample_is_an_error_row(tmp_path: Path, client: Any) -> None:
     spec = campaign.load(write(tmp_path, text))
     share = {s.run: s.params["faults.drop.ABS_PlantTruth.share"] for s in spec.samples}
     assert set(share.values()) == {0.0, 1.0}
-    df = campaign.run(spec, client, out=tmp_path / "out")
+    keep = tmp_path / "keep"
+    df = campaign.run(spec, client, out=tmp_path / "out", keep_runs=keep)
     assert len(df) == 6
     for row in df.itertuples():
+        run_dir = keep / task.task_key(row.run, "oracle")
         if share[row.run] == 1.0:
             assert "ABS_PlantTruth" in row.error and "DataError" in row.error
+            summary = json.loads((run_dir / "summary.json").read_text())
+            assert "ABS_PlantTruth" in summary["aborted"]  # the kept folder says why
         else:
             assert row.error is None or pd.isna(row.error)
             assert row.stopping_distance_m > 0
+            # --keep-runs: the in-process run's artefacts, as a sil run folder has them
+            summary = json.loads((run_dir / "summary.json").read_text())
+            assert summary["stopping_distance_m"] == row.stopping_distance_m
+            lines = (run_dir / "truth.csv").read_text().count("\n")
+            assert lines == summary["cycles"] + 1
+            assert (run_dir / "trace.log").stat().st_size > 0
     assert "## Errors" in (tmp_path / "out" / report.REPORT_MD).read_text()
 
 
