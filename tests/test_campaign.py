@@ -85,6 +85,7 @@ def test_eight_runs_end_to_end(tmp_path: Path, client: Any) -> None:
     # every varied parameter and metric is a column; parquet and csv hold the same rows
     for col in ("plant.theta", "plant.alpha_rad", "sensors.seed", *task.METRICS):
         assert col in df
+    assert df["vx_bias_mps"].abs().max() < 1.0 and df["slip_shortfall"].notna().any()
     pq = pd.read_parquet(out / engine.RESULTS_PARQUET)
     csv = pd.read_csv(out / engine.RESULTS_CSV)
     assert keys(pq) == keys(csv) == keys(df)
@@ -158,6 +159,8 @@ def test_bus_loop_runs_two_process_sil_and_agrees(
     assert bus["error"].isna().all()
     for m in (*task.METRICS, *task.COUNTS):
         assert bus[m].tolist() == pytest.approx(inproc[m].tolist(), nan_ok=True), m
+    for m in task.DIAGNOSTICS:  # from truth.csv (9 digits) against the rows in memory
+        assert bus[m].tolist() == pytest.approx(inproc[m].tolist(), rel=1e-6, abs=1e-7), m
     for r in range(2):
         run_dir = keep / task.task_key(r, "ukf")
         assert (run_dir / "ecu_report.json").exists()  # the ECU was its own process

@@ -31,6 +31,8 @@ QUANTITIES = (
     ("stopping_distance_m", "stopping distance [m]"),
     ("ratio_to_oracle", "distance / oracle's"),
     ("vx_error_rms_mps", "v_x error rms [m/s]"),
+    ("vx_bias_mps", "v_x bias [m/s]"),
+    ("slip_shortfall", "slip below reference"),
     ("theta_settle_s", "theta settle [s]"),
     ("lock_fraction", "lock fraction"),
 )

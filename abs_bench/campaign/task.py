@@ -20,6 +20,9 @@ import traceback
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+import pandas as pd
+
 from abs_bench import rundir
 from abs_bench import scenario as scn_mod
 from abs_bench.codec import Codec
@@ -39,6 +42,10 @@ METRICS = (
     "peak_slip",
 )
 COUNTS = ("cycles", "late_commands", "missing_commands", "fallback_cycles")
+DIAGNOSTICS = ("vx_bias_mps", "slip_shortfall")
+"""Why a run did what it did, from its truth rows (campaign columns, not in summary.json):
+``vx_bias_mps`` the mean signed v_x estimate error and ``slip_shortfall`` the mean of
+(reference slip - true slip) while ABS controls, both from 0.3 s on and above 3 m/s."""
 SCENARIO_COLUMNS = {
     "plant.theta": "theta",
     "plant.sigma0": "sigma0",
@@ -77,10 +84,11 @@ def run_task(task: dict[str, Any]) -> dict[str, Any]:
         for key, attr in SCENARIO_COLUMNS.items():
             rec.setdefault(key, getattr(scn, attr))
         if task.get("loop", "inprocess") == "bus":
-            summary = _run_bus(task)
+            summary, truth = _run_bus(task)
         else:
-            summary = _run_inprocess(task, scn)
+            summary, truth = _run_inprocess(task, scn)
         rec.update({k: summary.get(k) for k in (*METRICS, *COUNTS)})
+        rec.update(diagnostics(truth))
         ecu = (summary.get("timing") or {}).get("ecu") or {}
         rec["coasted_cycles"] = ecu.get("coasted_cycles")
         rec["failsafe_events"] = len(ecu.get("failsafe_events") or [])
@@ -103,7 +111,23 @@ def _keep_dir(task: dict[str, Any]) -> Path | None:
     return Path(keep) / task_key(task["run"], task["strategy"]) if keep else None
 
 
-def _run_inprocess(task: dict[str, Any], scn: scn_mod.Scenario) -> dict[str, Any]:
+def diagnostics(truth: pd.DataFrame) -> dict[str, float | None]:
+    """``DIAGNOSTICS`` from the truth rows (``rundir.COLUMNS``); None where nothing qualifies."""
+    t, vx = truth["t_s"].to_numpy(float), truth["v_x_mps"].to_numpy(float)
+    window = (t >= 0.3) & (vx >= 3.0)
+    fresh = window & (truth["est_fresh"].to_numpy(float) > 0)
+    bias = truth["vx_hat_mps"].to_numpy(float)[fresh] - vx[fresh]
+    ctrl = fresh & (truth["abs_active"].to_numpy(float) > 0)
+    short = truth["lambda_d"].to_numpy(float)[ctrl] - truth["slip"].to_numpy(float)[ctrl]
+    return {
+        "vx_bias_mps": round(float(np.mean(bias)), 6) if bias.size else None,
+        "slip_shortfall": round(float(np.mean(short)), 6) if short.size else None,
+    }
+
+
+def _run_inprocess(
+    task: dict[str, Any], scn: scn_mod.Scenario
+) -> tuple[dict[str, Any], pd.DataFrame]:
     from abs_bench import loop  # the orchestration layer, imported on the worker
 
     out = _keep_dir(task)
@@ -114,7 +138,8 @@ def _run_inprocess(task: dict[str, Any], scn: scn_mod.Scenario) -> dict[str, Any
         out_dir=out,
         meter_bus=out is not None,
     )
-    return loop.run(scn, task["strategy"], opts, _codec()).summary
+    res = loop.run(scn, task["strategy"], opts, _codec())
+    return res.summary, pd.DataFrame.from_records(res.rows, columns=rundir.COLUMNS)
 
 
 def _abs_bench_exe() -> list[str]:
@@ -127,7 +152,7 @@ def _abs_bench_exe() -> list[str]:
     return [sys.executable, "-m", "abs_bench.cli"]
 
 
-def _run_bus(task: dict[str, Any]) -> dict[str, Any]:
+def _run_bus(task: dict[str, Any]) -> tuple[dict[str, Any], pd.DataFrame]:
     """A real two-process ``sil --mode lockstep`` over udp_multicast on the task's own port."""
     keep = _keep_dir(task)
     with tempfile.TemporaryDirectory(prefix="abs-campaign-") as tmp:
@@ -163,7 +188,8 @@ def _run_bus(task: dict[str, Any]) -> dict[str, Any]:
         if not summary_path.exists():
             tail = (proc.stderr or proc.stdout).strip().splitlines()[-3:]
             raise AbsBenchError(f"sil exited {proc.returncode}: {' | '.join(tail)}")
-        return dict(json.loads(summary_path.read_text(encoding="utf-8")))
+        truth = pd.read_csv(out / rundir.TRUTH_CSV)
+        return dict(json.loads(summary_path.read_text(encoding="utf-8"))), truth
 
 
 def warm_up() -> float:
