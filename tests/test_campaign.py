@@ -185,11 +185,15 @@ def test_resume_after_an_interruption(tmp_path: Path, client: Any) -> None:
     assert keys(kept) == sorted((r["run"], r["strategy"]) for r in seen)  # all 3 on disk
     assert not (out / engine.RESULTS_PARQUET).exists()
 
+    # a preview of the first 4 runs, then the whole campaign: each adds only what is missing
+    part = campaign.run(spec, client, out=out, limit=4)
+    assert keys(part) == [(r, s) for r in range(4) for s in ("oracle", "ukf")]
+    assert "4 of the campaign's 6 runs" in (out / report.REPORT_MD).read_text()
     df = campaign.run(spec, client, out=out)
     assert keys(df) == [(r, s) for r in range(6) for s in ("oracle", "ukf")]
     meta = json.loads((out / engine.CAMPAIGN_JSON).read_text())
-    assert meta["sessions"][-1]["runs_done_before"] == 3
-    assert meta["sessions"][-1]["execution"]["runs"] == 12 - 3  # finished runs skipped
+    assert [x["runs_done_before"] for x in meta["sessions"]] == [0, 3, 8]
+    assert [x["execution"]["runs"] for x in meta["sessions"]] == [3, 8 - 3, 12 - 8]
     before = kept.set_index(["run", "strategy"])["stopping_distance_m"]
     after = df.set_index(["run", "strategy"]).loc[before.index, "stopping_distance_m"]
     assert before.tolist() == after.tolist()

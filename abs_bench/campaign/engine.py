@@ -69,6 +69,7 @@ class Options:
     report: bool = True
     on_result: Callable[[dict[str, Any], int, int], None] | None = None  # (record, done, total)
     bus_port_base: int = task_mod.BUS_PORT_BASE
+    limit: int | None = None  # only the first N samples: a preview the full campaign extends
 
 
 def versions() -> dict[str, str]:
@@ -220,7 +221,7 @@ class Progress:
 def tasks_of(spec: CampaignSpec, opt: Options, skip: set[tuple[int, str]]) -> list[dict[str, Any]]:
     """The tasks still to run, sample-major (so both strategies of a run finish together)."""
     out = []
-    for s in spec.samples:
+    for s in spec.samples[: opt.limit]:
         for j, strategy in enumerate(spec.strategies):
             if (s.run, strategy) in skip:
                 continue
@@ -289,6 +290,8 @@ def run(
         if kw.get(k) is not None:
             kw[k] = Path(kw[k])
     opt = dataclasses.replace(opt, **kw)  # the caller's Options stay as they were
+    if opt.limit is not None and opt.limit < 1:
+        raise ConfigError(f"--runs must be >= 1, got {opt.limit}")
     if opt.loop not in task_mod.LOOPS:
         raise ConfigError(f"--loop must be one of {', '.join(task_mod.LOOPS)}, got {opt.loop!r}")
     if opt.loop == "inprocess":
@@ -303,7 +306,7 @@ def run(
     if opt.out is not None:
         opt.out.mkdir(parents=True, exist_ok=True)
         meta = _check_folder(opt.out, spec)
-    total = spec.runs * len(spec.strategies)
+    total = len(spec.samples[: opt.limit]) * len(spec.strategies)
     store = ResultStore(opt.out, opt.batch or max(1, min(200, total // 50)), opt.flush_s)
     todo = tasks_of(spec, opt, set(store.records))
     own, own_client = None, False

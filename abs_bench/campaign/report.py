@@ -81,6 +81,11 @@ def worst_runs(df: pd.DataFrame, n: int = N_WORST) -> pd.DataFrame:
     return cand.loc[order].head(n).assign(rank_by=key)
 
 
+def _runs_line(df: pd.DataFrame, spec: CampaignSpec) -> str:
+    n = int(df["run"].nunique())
+    return f"{n} runs" if n == spec.runs else f"{n} of the campaign's {spec.runs} runs"
+
+
 def _fmt(v: Any) -> str:
     if v is None or (isinstance(v, float) and not math.isfinite(v)):
         return "n/a"
@@ -247,7 +252,8 @@ def write_report(out: Path, spec: CampaignSpec, df: pd.DataFrame) -> dict[str, A
     )
     err_view = errors[["run", "strategy", "error"]].head(20)
     intro = (f"{spec.description}\n\n" if spec.description else "") + (
-        f"{spec.runs} runs x {len(spec.strategies)} strategies ({', '.join(spec.strategies)}), "
+        f"{_runs_line(df, spec)} x {len(spec.strategies)} strategies "
+        f"({', '.join(spec.strategies)}), "
         f"base `{spec.base}`, master seed {spec.seed}; varied: "
         f"{', '.join(f'`{d.key}` {d.to_json()}' for d in spec.dists) or 'nothing'}"
         + (f"; faults {', '.join(spec.faults)}" if spec.faults else "")

@@ -45,6 +45,13 @@ def add_subparser(subparsers: Any) -> argparse.ArgumentParser:
         help="inprocess (default): plant and ECU in one process, no sockets; bus: a real "
         "two-process `sil --mode lockstep` per run over udp_multicast",
     )
+    sp.add_argument(
+        "--runs",
+        type=int,
+        metavar="N",
+        help="only the first N runs (the same samples the full campaign starts with; "
+        "rerun without --runs on the same --out to complete it)",
+    )
     sp.add_argument("-q", "--quiet", action="store_true", help="no progress output")
     sp.set_defaults(func=cmd_campaign)
     return sp
@@ -66,6 +73,7 @@ def cmd_campaign(a: argparse.Namespace) -> int:
         scheduler=a.scheduler,
         keep_runs=Path(a.keep_runs) if a.keep_runs else None,
         loop=a.loop,
+        limit=a.runs,
         progress=not a.quiet,
         stream=sys.stderr,
     )
