@@ -146,7 +146,7 @@ def _check_folder(out: Path, spec: CampaignSpec) -> dict[str, Any] | None:
     """The folder's campaign.json if it belongs to ``spec``; refuse another campaign's."""
     p = out / CAMPAIGN_JSON
     if not p.exists():
-        if (out / PARTS).exists():
+        if any((out / PARTS).glob("part-*.parquet")):
             raise ConfigError(f"{out}: has result parts but no {CAMPAIGN_JSON}; use a new --out")
         return None
     import json
