@@ -343,7 +343,10 @@ faults.drop.ABS_WheelSpeed.share = { uniform = [0.0, 0.05] }
         ("[vary]\nplant.theta_steps.0.t_s = { uniform = [1.0, 2.0] }\n", "plant.theta_steps.0"),
         ("[set]\nsensors.omega_noise_std = -1.0\n", "sensors.omega_noise_std"),
         ("[vary]\nfaults.drop.ABS_Nope.share = { uniform = [0.0, 0.1] }\n", "ABS_Nope"),
-        ("[vary]\nfaults.drop.ABS_WheelSpeed.share = { uniform = [0.5, 1.5] }\n", "share"),
+        (
+            "[vary]\nfaults.drop.ABS_WheelSpeed.share = { uniform = [0.5, 1.5] }\n",
+            "faults.drop.ABS_WheelSpeed.share",
+        ),
         ('strategies = ["ukf", "kalman"]\n', "kalman"),
         ("[vary]\nplant.v0_mps = { grid = [10.0, 20.0, 30.0] }\n", "multiple of the grid"),
     ],

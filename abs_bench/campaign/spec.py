@@ -474,17 +474,20 @@ def _sample(
             f"{src}: run {i}: {where} {culprit} = {({**fixed, **params}).get(culprit)!r}: {e}"
         ) from e
     texts = list(faults)
+    where = ["faults"] * len(texts)
     for (kind, message), kv in fault_kv.items():
         kv = dict(kv)
+        keys = ", ".join(f"faults.{kind}.{message}.{k}" for k in kv)
         kv.setdefault(
             "seed", int(_run_seed(seed, i, f"faults.{kind}.{message}").integers(2**31 - 1))
         )
         texts.append(_fault_text(kind, message, kv))
-    for t in texts:
+        where.append(keys)
+    for t, w in zip(texts, where, strict=True):
         try:
             faults_mod.parse(t, codec)
         except ConfigError as e:
-            raise ConfigError(f"{src}: run {i}: faults: {e}") from e
+            raise ConfigError(f"{src}: run {i}: {w}: {e}") from e
     return Sample(i, params, doc, tuple(texts))
 
 
