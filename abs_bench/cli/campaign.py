@@ -7,6 +7,7 @@ names a running one; results go to DIR as they come, so the same command resumes
 from __future__ import annotations
 
 import argparse
+import logging
 import os
 import sys
 from pathlib import Path
@@ -65,6 +66,10 @@ def cmd_campaign(a: argparse.Namespace) -> int:
         from abs_bench.errors import ConfigError
 
         raise ConfigError("--workers must be >= 1")
+    if not getattr(a, "debug", False):
+        # dask sets its loggers to INFO, which the CLI's root handler would print
+        for name in ("distributed", "dask"):
+            logging.getLogger(name).setLevel(logging.WARNING)
     spec = campaign.load(a.campaign)  # every sample validated before a worker starts
     out = Path(a.out)
     opts = engine.Options(
