@@ -67,7 +67,9 @@ def cmd_campaign(a: argparse.Namespace) -> int:
 
         raise ConfigError("--workers must be >= 1")
     if not getattr(a, "debug", False):
-        # dask sets its loggers to INFO, which the CLI's root handler would print
+        # importing distributed sets its loggers to INFO, which the CLI's root handler prints
+        import distributed  # noqa: F401
+
         for name in ("distributed", "dask"):
             logging.getLogger(name).setLevel(logging.WARNING)
     spec = campaign.load(a.campaign)  # every sample validated before a worker starts
