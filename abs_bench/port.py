@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
+from typing import Any
 
 import can
 
@@ -55,6 +56,8 @@ class Port:
         self.faults_on = False
         self.fault_time: Callable[[], float] = lambda: 0.0
         self.own_echoes = 0
+        self.own_echo_s = 0.0  # time of the echoes received by non-blocking calls
+        self._echo_polls = 0  # how many those were
         self.error_frames = 0
         self.received = 0
 
@@ -97,10 +100,16 @@ class Port:
     def recv(self, timeout: float) -> can.Message | None:
         """The next frame from another node (error frames included), or None on timeout.
 
-        Own echoes are dropped here; ``timeout`` bounds the whole call.
+        Own echoes are dropped here, counted, and the time they cost is summed (from the
+        receive call's return: python-can has already unpacked the datagram into a Message
+        before its ID can be seen, which is the part that cannot be cut from here);
+        ``timeout`` bounds the whole call.
         """
-        deadline = time.perf_counter() + timeout
+        clock = time.perf_counter
+        deadline = clock() + timeout
+        own = self.own_ids
         while True:
+            t_call = clock()
             msg = recv_frame(self.bus, self.resolved, timeout)
             if msg is None:
                 return None
@@ -109,9 +118,13 @@ class Port:
                 if self.trace is not None:
                     self.trace.log(msg)
                 return msg
-            if msg.arbitration_id in self.own_ids:
+            if msg.arbitration_id in own:
+                now = clock()
                 self.own_echoes += 1
-                timeout = max(0.0, deadline - time.perf_counter())
+                if timeout == 0.0:  # a blocking call may have waited for it: not a cost
+                    self.own_echo_s += now - t_call
+                    self._echo_polls += 1
+                timeout = max(0.0, deadline - now)
                 continue
             self.received += 1
             if self.trace is not None:
@@ -119,6 +132,27 @@ class Port:
             if self.metering and self.meter is not None:
                 self.meter.add(msg, timestamp=self.meter_time(msg))
             return msg
+
+    def echo_report(self, wall_s: float | None = None) -> dict[str, Any]:
+        """Own echoes received and dropped: count, and cost per echo timed on the receives
+        that did not block (a blocking one may have waited for it), times the count.
+
+        ``udp_multicast`` loops every frame back to its sender; turning the loop off
+        (``IP_MULTICAST_LOOP``) would deafen the other process on this host, so each process
+        pays for its own frames once, here, in the wait between cycles.
+        """
+        n = self._echo_polls
+        mean = self.own_echo_s / n if n else None
+        est = None if mean is None else mean * self.own_echoes
+        return {
+            "own_echoes": self.own_echoes,
+            "timed": n,
+            "mean_us": None if mean is None else round(1e6 * mean, 2),
+            "estimated_total_s": None if est is None else round(est, 6),
+            "estimated_share_of_wall": round(est / wall_s, 6)
+            if est is not None and wall_s
+            else None,
+        }
 
     def drain(self) -> list[can.Message]:
         """Every frame already queued, without blocking (a real-time backlog)."""

@@ -18,6 +18,7 @@ from typing import IO, Any
 import numpy as np
 
 from . import metrics
+from .realtime import WriterThread, with_verdict
 
 TRUTH_COLUMNS = (
     "t_s",
@@ -68,38 +69,39 @@ def _fmt(v: Any) -> str:
 
 
 class TruthWriter:
-    """``truth.csv`` written in bulk, off the 1 ms path.
+    """``truth.csv`` written by a thread (``abs-bench-truth``), off the 1 ms path.
 
-    Rows are kept as tuples and formatted only on ``flush`` (every ``flush_every`` rows and at
-    ``close``), so a cycle pays one list append. A crash loses at most the rows since the
-    last flush; a signal or an exception reaches ``close`` through the caller's ``finally``.
+    A cycle pays two list appends and a queue put: rows are formatted and written by the
+    thread and flushed every ``flush_every_s``. A crash loses at most the rows since the last
+    flush; a signal or an exception reaches ``close`` through the caller's ``finally``, and
+    ``close`` writes every row added. ``rows`` keeps the tuples for the run's metrics.
     """
 
-    def __init__(self, path: Path, flush_every: int = 200) -> None:
+    def __init__(self, path: Path, flush_every_s: float = 0.25) -> None:
         self.path = path
         self._f: IO[str] = open(path, "w", newline="", encoding="utf-8")  # noqa: SIM115
         self._w = csv.writer(self._f, lineterminator="\n")
         self._w.writerow(COLUMNS)
-        self._pending: list[tuple[Any, ...]] = []
-        self.flush_every = flush_every
         self.rows: list[tuple[Any, ...]] = []
+        self._thread = WriterThread("truth", self._write, self._f.flush, flush_every_s)
 
     def add(self, row: tuple[Any, ...]) -> None:
         self.rows.append(row)
-        self._pending.append(row)
-        if len(self._pending) >= self.flush_every:
-            self.flush()
+        self._thread.put(row)
 
-    def flush(self) -> None:
-        if self._pending:
-            self._w.writerows([[_fmt(v) for v in r] for r in self._pending])
-            self._pending.clear()
-        self._f.flush()
+    def _write(self, rows: list[tuple[Any, ...]]) -> None:
+        self._w.writerows([[_fmt(v) for v in r] for r in rows])
+
+    @property
+    def flushes(self) -> int:
+        return self._thread.flushes
 
     def close(self) -> None:
         if not self._f.closed:
-            self.flush()
-            self._f.close()
+            try:
+                self._thread.close()
+            finally:
+                self._f.close()
 
 
 def write_json_atomic(path: Path, data: dict[str, Any]) -> None:
@@ -131,6 +133,7 @@ def merge_ecu_report(
     """The plant's summary with the ECU's report under ``timing.ecu`` and ``faults.ecu``.
 
     An ECU that wrote no report (killed, crashed) is recorded as missing with its exit code.
+    The real-time verdict is made again with the ECU's fail-safe events.
     """
     rep: dict[str, Any] = (
         dict(ecu_report)
@@ -139,12 +142,12 @@ def merge_ecu_report(
     )
     rep.setdefault("exit_code", exit_code)
     out = dict(summary)
-    out.setdefault("timing", {})["ecu"] = rep
+    out["timing"] = {**(out.get("timing") or {}), "ecu": rep}
     faults = out.setdefault("faults", {})
     faults["ecu"] = rep.get("faults")
     if rep.get("killed"):
         faults["ecu_killed"] = True
-    return out
+    return with_verdict(out)  # the ECU's fail-safe events count too
 
 
 def _finite(v: Any) -> Any:

@@ -1,8 +1,9 @@
 """Traces: recording every frame a node sees, and reading a recorded trace back.
 
 Both go through python-can. The writer's format follows the file suffix (python-can's
-``can.Logger``): ``.log`` is the candump format that can-utils reads. Frames are flushed often,
-so a crash or Ctrl-C loses at most the last fraction of a second.
+``can.Logger``): ``.log`` is the candump format that can-utils reads. Formatting and writing
+happen on a writer thread, off the 1 ms path; frames are flushed every 0.25 s, so a crash loses
+at most the last fraction of a second and Ctrl-C loses nothing.
 
 The reader accepts any format python-can reads, chosen by suffix as ``can.LogReader`` does.
 Text formats are read through a line counter, so a garbled line is reported as ``file:line``;
@@ -14,7 +15,6 @@ from __future__ import annotations
 
 import gzip
 import re
-import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import IO, Any, cast
@@ -25,6 +25,7 @@ from can.io.generic import MessageReader
 
 from .codec import Codec
 from .errors import AbsBenchError, ConfigError, FrameDecodeError
+from .realtime import WriterThread
 
 
 class TraceRecorder:
@@ -32,6 +33,10 @@ class TraceRecorder:
 
     The first path is the run's candump ``trace.log``; ``--log FILE`` adds another in any
     format python-can writes (by suffix: .log, .asc, .blf, .csv, .trc, ...).
+
+    ``log`` only stamps the frame and queues it: a writer thread (``abs-bench-trace``) formats
+    and writes, and flushes every ``flush_every_s``; ``close`` writes the rest and joins it.
+    A logged frame must not be changed afterwards (the thread reads it later).
     """
 
     def __init__(
@@ -43,35 +48,53 @@ class TraceRecorder:
             try:
                 self.writers.append(can.Logger(str(path)))
             except (ValueError, OSError) as e:
+                for w in self.writers:
+                    w.stop()
                 raise ConfigError(f"cannot record to {path}: {e}") from e
         self.label = label
         self.flush_every_s = flush_every_s
-        self._last_flush = time.monotonic()
         self.count = 0
         self.error_frames = 0
+        self._closed = False
+        self._thread = WriterThread("trace", self._write, self.flush, flush_every_s)
 
     def log(self, msg: can.Message, is_rx: bool = True) -> None:
         msg.channel = self.label
         msg.is_rx = is_rx
         self.error_frames += int(msg.is_error_frame)
-        for w in self.writers:
-            w.on_message_received(msg)
         self.count += 1
-        now = time.monotonic()
-        if now - self._last_flush >= self.flush_every_s:
-            self.flush()
-            self._last_flush = now
+        self._thread.put(msg)
+
+    def _write(self, batch: list[can.Message]) -> None:
+        for w in self.writers:
+            for msg in batch:
+                w.on_message_received(msg)
+
+    @property
+    def flushes(self) -> int:
+        """How many times the writer thread has flushed (the cadence, for tests)."""
+        return self._thread.flushes
 
     def flush(self) -> None:
-        """Push text formats to disk; binary BLF is complete only after ``close()``."""
+        """Push text formats to disk; binary BLF is complete only after ``close()``.
+
+        Called by the writer thread; from elsewhere only after ``close()``.
+        """
         for w in self.writers:
             f = getattr(w, "file", None)
             if f is not None and not f.closed and hasattr(f, "flush"):
                 f.flush()
 
     def close(self) -> None:
-        for w in self.writers:
-            w.stop()
+        """Every frame logged so far written, the thread joined, the files closed."""
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            self._thread.close()
+        finally:
+            for w in self.writers:
+                w.stop()
 
 
 # python-can's readers of text and of binary files; they take an open file as well as a path

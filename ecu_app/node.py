@@ -7,6 +7,7 @@ announces a new run, and writes each run's report (supervision, timing, fail-saf
 
 from __future__ import annotations
 
+import gc
 import logging
 import os
 import signal
@@ -18,6 +19,7 @@ from typing import Any, TextIO
 
 import can
 
+from abs_bench import realtime
 from abs_bench.bus import ResolvedBus
 from abs_bench.codec import Codec
 from abs_bench.faults import FaultInjector
@@ -29,6 +31,8 @@ from abs_bench.supervision import DEFAULT_TIMEOUT_FACTOR
 from .session import RECOVER_CYCLES, EcuSession
 
 log = logging.getLogger(__name__)
+
+OVERDUE_FRACTION = 0.8  # of a cycle: when EcuSession.on_idle runs an incomplete cycle
 
 
 class EcuNode:
@@ -47,8 +51,11 @@ class EcuNode:
         timeout_factor: float = DEFAULT_TIMEOUT_FACTOR,
         recover_cycles: int = RECOVER_CYCLES,
         wall: Callable[[], float] = time.time,
+        policy: realtime.RealtimePolicy | None = None,
     ) -> None:
         self.resolved = resolved
+        self.policy = policy or realtime.RealtimePolicy()
+        self.process: dict[str, Any] = {}
         self.codec = codec or Codec()
         self.session = EcuSession(self.codec, strategy, timeout_factor, recover_cycles)
         self.faults = faults
@@ -83,7 +90,12 @@ class EcuNode:
             self._say(f"ecu: run {s.run_id}: ready ({s.strategy})")
         if s.runs_done != runs_before:
             self.port.faults_on = False
-            rep = {**s.report(), "faults": self.faults.summary() if self.faults else None}
+            rep = {
+                **s.report(),
+                "faults": self.faults.summary() if self.faults else None,
+                "process": self.process,
+                "own_echo": self.port.echo_report(),
+            }
             self.reports.append(rep)
             c = rep["compute_us"]
             self._say(
@@ -95,6 +107,8 @@ class EcuNode:
                 write_json_atomic(self.report_path, rep)
             if self.max_runs is not None and s.runs_done >= self.max_runs:
                 self._stop = True
+            elif not gc.isenabled():
+                gc.collect()  # between runs: what the loop left, while no cycle is due
 
     def serve(self) -> int:
         """Serve until stopped; returns the number of finished runs.
@@ -117,9 +131,36 @@ class EcuNode:
             f"ecu: {self.resolved.describe()}; strategy {s.strategy}; kernels ready in "
             f"{warm:.2f} s; waiting for the plant"
         )
+        applied = realtime.apply_policy(self.policy)
+        line = applied.refused_line("ecu")
+        if line:
+            self._say(line)
+        self.process = applied.report()
+        try:
+            with realtime.gc_quiet(self.policy.gc_freeze):
+                self.process["gc_enabled_in_loop"] = gc.isenabled()
+                self.process["gc_frozen_objects"] = gc.get_freeze_count()
+                return self._loop()
+        finally:
+            applied.restore()
+
+    def _wait_s(self) -> float:
+        """How long the next receive may sleep.
+
+        Real time with a cycle half in: until shortly before that cycle is overdue, then
+        polls (``realtime.recv_timeout``); the missing frame wakes the receive anyway.
+        Otherwise 50 ms, which only paces the status frame and the stop flag.
+        """
+        s, p = self.session, self.session.pending
+        if p is None or s.lockstep:
+            return 0.05
+        left = p.t_first + OVERDUE_FRACTION * s.dt - self.wall()
+        return realtime.recv_timeout(left)
+
+    def _loop(self) -> int:
+        s = self.session
         while not self._stop:
-            wait = 0.0002 if (s.pending is not None and not s.lockstep) else 0.05
-            msg = self.port.recv(wait)
+            msg = self.port.recv(self._wait_s())
             now = self.wall()
             before = (s.state, s.runs_done)
             if msg is not None:

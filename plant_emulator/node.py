@@ -10,6 +10,7 @@ was late or missing.
 from __future__ import annotations
 
 import contextlib
+import gc
 import math
 import random
 import shutil
@@ -23,7 +24,7 @@ from typing import Any, TextIO
 import can
 from tqdm import tqdm
 
-from abs_bench import __version__, dbc, kernels, rundir
+from abs_bench import __version__, dbc, kernels, realtime, rundir
 from abs_bench.bus import ResolvedBus
 from abs_bench.codec import Codec
 from abs_bench.errors import BusError, BusTimeoutError
@@ -48,6 +49,7 @@ class PlantOptions:
     progress: bool = True
     run_id: int | None = None
     extra_logs: tuple[Path, ...] = ()
+    policy: realtime.RealtimePolicy = realtime.RealtimePolicy()
 
 
 class PlantNode:
@@ -102,16 +104,24 @@ class PlantNode:
             self.port.meter_time = lambda m: core.t_s
         self._bar: tqdm | None = None
         self._next_line = 0.0
+        self.spin_s = 0.0 if self.lockstep else realtime.SPIN_S
+        self.process: dict[str, Any] = {}
 
     # ------------------------------------------------------------------ bus edge
     def _recv_until(self, deadline: float, stop: Callable[[], bool] | None = None) -> None:
+        """Take frames until ``deadline``: asleep in the receive until ``spin_s`` before it,
+        then polling, so the wake-up latency of a sleep does not land on the deadline."""
+        spin = self.spin_s
         while True:
             if stop is not None and stop():
                 return
             # with no time left, still take what is already queued, without blocking
-            msg = self.port.recv(max(deadline - self.clock(), 0.0))
+            left = deadline - self.clock()
+            msg = self.port.recv(realtime.recv_timeout(left, spin) if spin else max(left, 0.0))
             if msg is None:
-                return
+                if left <= 0.0 or not spin:
+                    return
+                continue
             if not msg.is_error_frame:
                 self.session.on_frame(msg)
 
@@ -148,10 +158,19 @@ class PlantNode:
         t_start_wall = self.wall()
         aborted: str | None = None
         wall_s = math.nan
+        applied: realtime.Applied | None = None
         try:
             kernels.warm_up()  # compiled before the handshake: no JIT in the 1 ms loop
+            applied = realtime.apply_policy(self.opt.policy, realtime=not self.lockstep)
+            line = applied.refused_line("plant")
+            if line:
+                self._say(line)
+            self.process = applied.report()
             self.wait_for_ecu()
-            wall_s = self._manoeuvre(truth)
+            with realtime.gc_quiet(self.opt.policy.gc_freeze):
+                self.process["gc_enabled_in_loop"] = gc.isenabled()
+                self.process["gc_frozen_objects"] = gc.get_freeze_count()
+                wall_s = self._manoeuvre(truth)
         except KeyboardInterrupt:
             aborted = "interrupted"
             self._try_abort()
@@ -165,8 +184,12 @@ class PlantNode:
             self.port.metering = self.port.faults_on = False
             if self._bar is not None:
                 self._bar.close()
-            truth.close()
-            self.port.trace.close()
+            if applied is not None:
+                applied.restore()
+            try:
+                truth.close()
+            finally:
+                self.port.trace.close()
             summary = self._summary(truth.rows, wall_s, t_start_wall, aborted)
             rundir.write_summary(self.out, summary)
         return summary
@@ -276,7 +299,11 @@ class PlantNode:
                     round(cycles * self.dt / wall_s, 3) if finite and wall_s > 0 else None
                 ),
                 "timing": {
-                    "plant": s.report(),
+                    "plant": {
+                        **s.report(),
+                        "process": self.process,
+                        "own_echo": port.echo_report(wall_s if finite else None),
+                    },
                     "bus_load": bus_load_report(
                         port.meter,
                         dbc.predicted_bus_load(
@@ -294,4 +321,4 @@ class PlantNode:
                 "scenario_definition": scn.to_dict(),
             }
         )
-        return res
+        return realtime.with_verdict(res)

@@ -20,6 +20,7 @@ from ..codec import Codec
 from ..errors import ConfigError
 from ..faults import FaultInjector, FaultSpec
 from ..protocol import MODES
+from ..realtime import RealtimePolicy, check_cpu, pair_cpus
 
 # TODO(lead): moves to abs_bench/protocol.py; the only definition until then
 
@@ -207,3 +208,52 @@ def figures(out: Path, no_plots: bool) -> None:
         print(f"sil: figures not written: {e}", file=sys.stderr)
         return
     print(f"sil: figures {', '.join(p.name for p in paths)}", file=sys.stderr)
+
+
+# ---------------------------------------------------------------------------- real-time scheduling
+def add_realtime_args(p: argparse.ArgumentParser, pair: bool = False) -> None:
+    """``--cpu`` and ``--rt-priority`` (``pair``: sil's two processes, pinned apart by default)."""
+    g = p.add_argument_group("real-time scheduling (recorded under timing in summary.json)")
+    if pair:
+        g.add_argument(
+            "--cpu",
+            metavar="PLANT[,ECU]",
+            help="cores for the plant and the ECU process (default: the first two allowed "
+            "cores when there are two or more; 'none' leaves both unpinned)",
+        )
+    else:
+        g.add_argument("--cpu", type=int, metavar="N", help="pin this process to core N")
+    g.add_argument(
+        "--rt-priority",
+        type=int,
+        metavar="N",
+        help="SCHED_FIFO priority 1..99 and mlockall, where permitted (default: normal "
+        "scheduling); when refused the run says so in one line and goes on",
+    )
+
+
+def realtime_policy(a: argparse.Namespace) -> RealtimePolicy:
+    """The policy of a plant or ECU command line (or the one ``sil`` handed down)."""
+    check_cpu(a.cpu)
+    return RealtimePolicy(cpu=a.cpu, rt_priority=a.rt_priority)
+
+
+def realtime_pair(a: argparse.Namespace) -> tuple[list[str], list[str]]:
+    """sil's ``--cpu PLANT[,ECU]`` and ``--rt-priority`` as the plant's and the ECU's arguments."""
+    text = (a.cpu or "").strip().lower()
+    if text == "none":
+        cores: tuple[int | None, int | None] = (None, None)
+    else:
+        try:
+            given = [int(x) for x in text.split(",")] if text else []
+        except ValueError as e:
+            raise ConfigError(
+                f"--cpu {a.cpu!r}: expected PLANT[,ECU] core numbers or 'none'"
+            ) from e
+        if len(given) > 2 or (len(given) == 2 and given[0] == given[1]):
+            raise ConfigError(f"--cpu {a.cpu!r}: expected two different cores PLANT,ECU")
+        cores = pair_cpus(*given)  # each one an allowed core
+    RealtimePolicy(rt_priority=a.rt_priority)  # checked here, before any process starts
+    prio = [] if a.rt_priority is None else ["--rt-priority", str(a.rt_priority)]
+    plant, ecu = (([] if c is None else ["--cpu", str(c)]) + prio for c in cores)
+    return plant, ecu

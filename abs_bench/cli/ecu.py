@@ -9,7 +9,15 @@ from typing import Any
 from ..bus import open_bus
 from ..codec import Codec
 from ..protocol import STRATEGIES
-from ._common import add_bus_args, add_fault_args, add_resolved_args, resolved_bus, side_faults
+from ._common import (
+    add_bus_args,
+    add_fault_args,
+    add_realtime_args,
+    add_resolved_args,
+    realtime_policy,
+    resolved_bus,
+    side_faults,
+)
 
 
 def add_subparser(subparsers: Any) -> None:
@@ -18,6 +26,7 @@ def add_subparser(subparsers: Any) -> None:
     sp.add_argument("--max-runs", type=int, help="exit after this many manoeuvres")
     sp.add_argument("--report", help="write each run's ECU report (JSON) to this file")
     add_fault_args(sp)
+    add_realtime_args(sp)
     add_bus_args(sp)
     add_resolved_args(sp)
     sp.set_defaults(func=cmd_ecu)
@@ -28,6 +37,7 @@ def cmd_ecu(a: argparse.Namespace) -> int:
 
     codec = Codec()
     faults = side_faults(a.fault, codec, "ECU")
+    policy = realtime_policy(a)
     resolved = resolved_bus(a)
     bus = open_bus(resolved)
     try:
@@ -40,6 +50,7 @@ def cmd_ecu(a: argparse.Namespace) -> int:
             report_path=Path(a.report) if a.report else None,
             faults=faults,
             timeout_factor=a.timeout_factor,
+            policy=policy,
         )
         install_signal_handlers(node)
         node.serve()

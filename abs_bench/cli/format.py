@@ -31,8 +31,29 @@ def format_summary(s: dict[str, Any], out: Path) -> str:
     ]
     if s.get("aborted"):
         lines.append(f"  ABORTED: {s['aborted']}")
+    lines.append(format_verdict(s))
     lines += format_timing(s)
     return "\n".join(lines)
+
+
+def format_verdict(s: dict[str, Any]) -> str:
+    """``realtime: held`` / ``realtime: DEGRADED (reasons)`` / not applicable, in one line."""
+    v = s.get("realtime_verdict") or {}
+    if not v:
+        return "  realtime: no verdict recorded (an older summary)"
+    if not v.get("applies"):
+        return f"  realtime: verdict {v.get('label')}: lockstep waits for every answer"
+    share = v.get("late_missing_share")
+    fs = v.get("failsafe_events")
+    detail = (
+        f"late+missing {v['late'] + v['missing']}/{v['cycles']} cycles"
+        + ("" if share is None else f" = {100 * share:.3f} %")
+        + f", fail-safe events {'n/a' if fs is None else fs}"
+        f", fallback events {v.get('fallback_events')}"
+    )
+    if v.get("held"):
+        return f"  realtime: held ({detail}; limit {100 * v['limit_share']:g} %)"
+    return f"  realtime: DEGRADED: {'; '.join(v.get('reasons') or [])}"
 
 
 def _us(d: dict[str, Any] | None, key: str) -> str:
@@ -46,6 +67,7 @@ def format_timing(s: dict[str, Any]) -> list[str]:
     plant, ecu = tm.get("plant") or {}, tm.get("ecu") or {}
     lines = _latency_rows(plant, ecu)
     lines += _bus_load_rows(tm)
+    lines += _process_rows(plant, ecu)
     lines += _supervision_rows(plant, ecu)
     fs = ecu.get("failsafe_events") or []
     fb = plant.get("fallback_events") or []
@@ -72,6 +94,30 @@ def _latency_rows(plant: dict[str, Any], ecu: dict[str, Any]) -> list[str]:
         f"(late {plant.get('late')}, missing {plant.get('missing')}), "
         f"ECU over 1 ms {ecu.get('deadline_misses')}"
     )
+    return lines
+
+
+def _process_rows(plant: dict[str, Any], ecu: dict[str, Any]) -> list[str]:
+    """Scheduling in force and own-echo cost, per process."""
+    lines = []
+    for who, d in (("plant", plant), ("ECU", ecu)):
+        p = d.get("process") or {}
+        if p:
+            cpus = ",".join(map(str, p.get("affinity") or [])) or "?"
+            gc_ = "off in loop" if p.get("gc_enabled_in_loop") is False else "on"
+            lines.append(
+                f"  {who} scheduling: {p.get('policy')} prio {p.get('priority')}, cores {cpus}"
+                f"{' (pinned)' if p.get('pinned') else ''}, mlockall "
+                f"{'yes' if p.get('mlockall') else 'no'}, GC {gc_}"
+                + (f"; refused: {'; '.join(p['refused'])}" if p.get("refused") else "")
+            )
+        e = d.get("own_echo") or {}
+        if e:
+            mean = e.get("mean_us")
+            lines.append(
+                f"  {who} own echoes dropped: {e.get('own_echoes')}"
+                + ("" if mean is None else f", {mean:.1f} us each ({e.get('timed')} timed)")
+            )
     return lines
 
 

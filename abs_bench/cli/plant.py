@@ -12,11 +12,13 @@ from ..codec import Codec
 from ._common import (
     add_bus_args,
     add_fault_args,
+    add_realtime_args,
     add_resolved_args,
     add_scenario_args,
     default_out,
     figures,
     load_scenario,
+    realtime_policy,
     resolved_bus,
     side_faults,
 )
@@ -27,6 +29,7 @@ def add_subparser(subparsers: Any) -> None:
     sp = subparsers.add_parser("plant", help="run the plant emulator for one manoeuvre")
     add_scenario_args(sp)
     add_fault_args(sp)
+    add_realtime_args(sp)
     add_bus_args(sp)
     add_resolved_args(sp, scenario=True)
     sp.set_defaults(func=cmd_plant)
@@ -38,6 +41,7 @@ def cmd_plant(a: argparse.Namespace) -> int:
     scn = load_scenario(a)
     codec = Codec()
     faults = side_faults(a.fault, codec, "Plant")
+    policy = realtime_policy(a)
     resolved = resolved_bus(a)
     out = Path(a.out) if a.out else default_out(scn.name)
     print(f"plant: {resolved.describe()}", file=sys.stderr, flush=True)
@@ -54,6 +58,7 @@ def cmd_plant(a: argparse.Namespace) -> int:
                 progress=not a.quiet,
                 timeout_factor=a.timeout_factor,
                 extra_logs=tuple(Path(x) for x in a.log),
+                policy=policy,
             ),
             codec=codec,
             faults=faults,

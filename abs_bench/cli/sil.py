@@ -27,11 +27,13 @@ from ..scenario import Scenario
 from ._common import (
     add_bus_args,
     add_fault_args,
+    add_realtime_args,
     add_scenario_args,
     default_out,
     fault_argv,
     figures,
     load_scenario,
+    realtime_pair,
     resolved_bus,
     resolved_bus_argv,
     resolved_scenario_argv,
@@ -47,6 +49,7 @@ def add_subparser(subparsers: Any) -> None:
     add_scenario_args(sp)
     add_fault_args(sp)
     sp.add_argument("--strategy", choices=STRATEGIES, default="ukf", help="default ukf")
+    add_realtime_args(sp, pair=True)
     add_bus_args(sp)
     sp.set_defaults(func=cmd_sil)
 
@@ -59,17 +62,19 @@ class _Plan:
     bus: ResolvedBus
     faults: dict[str, list[FaultSpec]]
     out: Path
+    sched: tuple[list[str], list[str]] = ([], [])  # plant's, ECU's scheduling arguments
 
 
 def _resolve(a: argparse.Namespace) -> _Plan:
     scn = load_scenario(a)  # fail early, before any process starts
     faults = split_faults(a.fault, Codec())
+    sched = realtime_pair(a)
     bus = resolved_bus(a)
     out = Path(a.out) if a.out else default_out(scn.name, a.strategy)
     out.mkdir(parents=True, exist_ok=True)
     print(f"sil: {bus.describe()}", file=sys.stderr, flush=True)
     print(f"sil: run folder {out}", file=sys.stderr, flush=True)
-    return _Plan(scn, bus, faults, out)
+    return _Plan(scn, bus, faults, out, sched)
 
 
 def _ecu_cmd(a: argparse.Namespace, p: _Plan) -> list[str]:
@@ -87,6 +92,7 @@ def _ecu_cmd(a: argparse.Namespace, p: _Plan) -> list[str]:
         "--timeout-factor",
         str(a.timeout_factor),
         *fault_argv(p.faults["ECU"]),
+        *p.sched[1],
     ]
 
 
@@ -108,6 +114,7 @@ def _plant_cmd(a: argparse.Namespace, p: _Plan) -> list[str]:
         "--timeout-factor",
         str(a.timeout_factor),
         *fault_argv(p.faults["Plant"]),
+        *p.sched[0],
     ]
     if a.quiet:
         cmd += ["--quiet"]
