@@ -12,7 +12,8 @@ force so that the run summary states it:
   OS refuses is collected into one line; the run goes on with what it got.
 - :func:`gc_quiet` freezes the set-up heap and keeps the collector out of the loop.
 - :func:`recv_timeout` sleeps in the kernel until shortly before a deadline, then polls.
-- :class:`WriterThread` takes file formatting off the loop (trace and ``truth.csv``).
+- :class:`WriterThread` takes file formatting off the loop (trace and ``truth.csv``): onto a
+  thread, or into the loop's wait slack.
 - :func:`verdict` says whether a finished run held real time.
 """
 
@@ -280,12 +281,15 @@ _STOP = object()
 
 
 class WriterThread:
-    """Items handed over by the loop, written by a thread, flushed every ``flush_every_s``.
+    """Items handed over by the loop, written later, flushed every ``flush_every_s``.
 
-    ``put`` is one ``SimpleQueue.put`` (no formatting, no I/O on the caller's side). The thread
-    writes batches with ``write`` and calls ``flush`` at the cadence and at ``close``, which
-    joins it; a write error stops the thread and is raised by the next ``put`` or by
-    ``close``, so a full disk never passes silently.
+    ``put`` is one queue put (no formatting, no I/O on the caller's side). Threaded (the
+    default), a thread ``abs-bench-<name>`` writes batches with ``write``. Not threaded, the
+    loop itself calls ``pump(until)`` in its wait slack: a real-time loop under ``SCHED_FIFO``
+    must not wait for the GIL held by a normal-priority thread that another process has
+    preempted. Either way ``flush`` runs at the cadence and at ``close``, which writes the
+    rest (and joins the thread); a write error stops the writing and is raised by the next
+    ``put`` or by ``close``, so a full disk never passes silently.
     """
 
     def __init__(
@@ -294,7 +298,9 @@ class WriterThread:
         write: Callable[[list[Any]], None],
         flush: Callable[[], None],
         flush_every_s: float = 0.25,
+        threaded: bool = True,
     ) -> None:
+        self.name = f"abs-bench-{name}"
         self._q: queue.SimpleQueue[Any] = queue.SimpleQueue()
         self._write = write
         self._flush = flush
@@ -302,57 +308,88 @@ class WriterThread:
         self.error: BaseException | None = None
         self.flushes = 0
         self.written = 0
-        self._thread = threading.Thread(target=self._run, name=f"abs-bench-{name}", daemon=True)
-        self._thread.start()
+        self._last_flush = time.monotonic()
+        self._dirty = False
+        self._thread: threading.Thread | None = None
+        if threaded:
+            self._thread = threading.Thread(target=self._run, name=self.name, daemon=True)
+            self._thread.start()
 
     def put(self, item: Any) -> None:
         if self.error is not None:
-            raise DataError(f"{self._thread.name}: {self.error}") from self.error
+            raise DataError(f"{self.name}: {self.error}") from self.error
         self._q.put(item)
 
-    def _run(self) -> None:
-        q, last_flush, dirty = self._q, time.monotonic(), False
-        while True:
-            timeout = max(self.flush_every_s - (time.monotonic() - last_flush), 0.0)
+    def _take(self, first: Any | None, limit: int) -> tuple[list[Any], bool]:
+        """``first`` and what else is queued (up to ``limit``); whether the stop mark came."""
+        batch: list[Any] = []
+        if first is _STOP:
+            return batch, True
+        if first is not None:
+            batch.append(first)
+        while len(batch) < limit:
             try:
-                item = q.get(timeout=timeout if dirty else None)
+                nxt = self._q.get_nowait()
+            except queue.Empty:
+                break
+            if nxt is _STOP:
+                return batch, True
+            batch.append(nxt)
+        return batch, False
+
+    def _handle(self, batch: list[Any], final: bool) -> None:
+        if batch:
+            self._write(batch)
+            self.written += len(batch)
+            self._dirty = True
+        if self._dirty and (final or time.monotonic() - self._last_flush >= self.flush_every_s):
+            self._flush()
+            self.flushes += 1
+            self._last_flush, self._dirty = time.monotonic(), False
+
+    def _run(self) -> None:
+        while True:
+            wait = self.flush_every_s - (time.monotonic() - self._last_flush)
+            try:
+                item = self._q.get(timeout=max(wait, 0.0) if self._dirty else None)
             except queue.Empty:
                 item = None
-            batch: list[Any] = []
-            stop = item is _STOP
-            if item is not None and not stop:
-                batch.append(item)
-                while True:  # take what else is queued, so one write serves many items
-                    try:
-                        nxt = q.get_nowait()
-                    except queue.Empty:
-                        break
-                    if nxt is _STOP:
-                        stop = True
-                        break
-                    batch.append(nxt)
+            batch, stop = self._take(item, 1 << 30)
             try:
-                if batch:
-                    self._write(batch)
-                    self.written += len(batch)
-                    dirty = True
-                if dirty and (stop or time.monotonic() - last_flush >= self.flush_every_s):
-                    self._flush()
-                    self.flushes += 1
-                    last_flush, dirty = time.monotonic(), False
+                self._handle(batch, stop)
             except Exception as e:  # noqa: BLE001 - handed to the loop's thread
                 self.error = e
                 return
             if stop:
                 return
 
+    def pump(self, until: float, clock: Callable[[], float] = time.perf_counter) -> None:
+        """Not threaded: write queued items in small batches until ``clock() >= until``."""
+        if self._thread is not None or self.error is not None:
+            return
+        try:
+            while clock() < until:
+                batch, _ = self._take(None, 8)
+                self._handle(batch, False)
+                if not batch:
+                    return
+        except Exception as e:  # noqa: BLE001 - raised by the next put or by close
+            self.error = e
+
     def close(self) -> None:
         """Write what is queued, flush, join the thread; raises a write error it met."""
-        if self._thread.is_alive():
+        if self._thread is not None:
+            if self._thread.is_alive():
+                self._q.put(_STOP)
+                self._thread.join()
+        elif self.error is None:
             self._q.put(_STOP)
-            self._thread.join()
+            try:
+                self._handle(self._take(None, 1 << 30)[0], True)
+            except Exception as e:  # noqa: BLE001 - raised below as DataError
+                self.error = e
         if self.error is not None:
-            raise DataError(f"{self._thread.name}: {self.error}") from self.error
+            raise DataError(f"{self.name}: {self.error}") from self.error
 
 
 # ---------------------------------------------------------------------------- the verdict

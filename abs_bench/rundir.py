@@ -74,16 +74,18 @@ class TruthWriter:
     A cycle pays two list appends and a queue put: rows are formatted and written by the
     thread and flushed every ``flush_every_s``. A crash loses at most the rows since the last
     flush; a signal or an exception reaches ``close`` through the caller's ``finally``, and
-    ``close`` writes every row added. ``rows`` keeps the tuples for the run's metrics.
+    ``close`` writes every row added. ``rows`` keeps the tuples for the run's metrics. With
+    ``threaded`` False the owner calls ``pump`` in its wait slack instead.
     """
 
-    def __init__(self, path: Path, flush_every_s: float = 0.25) -> None:
+    def __init__(self, path: Path, flush_every_s: float = 0.25, threaded: bool = True) -> None:
         self.path = path
         self._f: IO[str] = open(path, "w", newline="", encoding="utf-8")  # noqa: SIM115
         self._w = csv.writer(self._f, lineterminator="\n")
         self._w.writerow(COLUMNS)
         self.rows: list[tuple[Any, ...]] = []
-        self._thread = WriterThread("truth", self._write, self._f.flush, flush_every_s)
+        self._thread = WriterThread("truth", self._write, self._f.flush, flush_every_s, threaded)
+        self.pump = self._thread.pump
 
     def add(self, row: tuple[Any, ...]) -> None:
         self.rows.append(row)

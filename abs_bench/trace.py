@@ -36,11 +36,16 @@ class TraceRecorder:
 
     ``log`` only stamps the frame and queues it: a writer thread (``abs-bench-trace``) formats
     and writes, and flushes every ``flush_every_s``; ``close`` writes the rest and joins it.
-    A logged frame must not be changed afterwards (the thread reads it later).
+    With ``threaded`` False the owner calls ``pump`` in its wait slack instead (see
+    ``realtime.WriterThread``). A logged frame must not be changed afterwards.
     """
 
     def __init__(
-        self, paths: Path | list[Path], label: str = "vcan0", flush_every_s: float = 0.25
+        self,
+        paths: Path | list[Path],
+        label: str = "vcan0",
+        flush_every_s: float = 0.25,
+        threaded: bool = True,
     ) -> None:
         self.paths = [paths] if isinstance(paths, Path) else list(paths)
         self.writers = []
@@ -56,7 +61,8 @@ class TraceRecorder:
         self.count = 0
         self.error_frames = 0
         self._closed = False
-        self._thread = WriterThread("trace", self._write, self.flush, flush_every_s)
+        self._thread = WriterThread("trace", self._write, self.flush, flush_every_s, threaded)
+        self.pump = self._thread.pump
 
     def log(self, msg: can.Message, is_rx: bool = True) -> None:
         msg.channel = self.label

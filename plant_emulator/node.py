@@ -39,6 +39,8 @@ from abs_bench.trace import TraceRecorder
 
 from .session import PlantSession
 
+PUMP_MARGIN_S = 0.0001  # writing in the slack stops this long before the polling starts
+
 
 @dataclass
 class PlantOptions:
@@ -105,18 +107,23 @@ class PlantNode:
         self._bar: tqdm | None = None
         self._next_line = 0.0
         self.spin_s = 0.0 if self.lockstep else realtime.SPIN_S
+        self._pumps: tuple[Callable[[float, Callable[[], float]], None], ...] = ()
         self.process: dict[str, Any] = {}
 
     # ------------------------------------------------------------------ bus edge
     def _recv_until(self, deadline: float, stop: Callable[[], bool] | None = None) -> None:
         """Take frames until ``deadline``: asleep in the receive until ``spin_s`` before it,
         then polling, so the wake-up latency of a sleep does not land on the deadline."""
-        spin = self.spin_s
+        spin, s = self.spin_s, self.session
         while True:
             if stop is not None and stop():
                 return
             # with no time left, still take what is already queued, without blocking
             left = deadline - self.clock()
+            if spin and left > spin + PUMP_MARGIN_S and (s.answered() or s.cmd_timed_out):
+                for pump in self._pumps:  # the cycle's answer is in: write in the slack
+                    pump(deadline - spin - PUMP_MARGIN_S, self.clock)
+                left = deadline - self.clock()
             msg = self.port.recv(realtime.recv_timeout(left, spin) if spin else max(left, 0.0))
             if msg is None:
                 if left <= 0.0 or not spin:
@@ -151,10 +158,13 @@ class PlantNode:
     def run(self) -> dict[str, Any]:
         self.out.mkdir(parents=True, exist_ok=True)
         label = self.resolved.channel if self.resolved.interface == "socketcan" else "vcan0"
+        # real time: the writers work in the loop's slack (no GIL shared with a thread)
+        threaded = self.lockstep
         self.port.trace = TraceRecorder(
-            [self.out / rundir.TRACE_LOG, *self.opt.extra_logs], label=label
+            [self.out / rundir.TRACE_LOG, *self.opt.extra_logs], label=label, threaded=threaded
         )
-        truth = rundir.TruthWriter(self.out / rundir.TRUTH_CSV)
+        truth = rundir.TruthWriter(self.out / rundir.TRUTH_CSV, threaded=threaded)
+        self._pumps = (truth.pump, self.port.trace.pump)
         t_start_wall = self.wall()
         aborted: str | None = None
         wall_s = math.nan
