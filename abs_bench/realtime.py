@@ -299,8 +299,10 @@ class WriterThread:
         flush: Callable[[], None],
         flush_every_s: float = 0.25,
         threaded: bool = True,
+        clock: Callable[[], float] = time.monotonic,
     ) -> None:
         self.name = f"abs-bench-{name}"
+        self._clock = clock  # of the flush cadence
         self._q: queue.SimpleQueue[Any] = queue.SimpleQueue()
         self._write = write
         self._flush = flush
@@ -308,7 +310,7 @@ class WriterThread:
         self.error: BaseException | None = None
         self.flushes = 0
         self.written = 0
-        self._last_flush = time.monotonic()
+        self._last_flush = clock()
         self._dirty = False
         self._thread: threading.Thread | None = None
         if threaded:
@@ -342,14 +344,14 @@ class WriterThread:
             self._write(batch)
             self.written += len(batch)
             self._dirty = True
-        if self._dirty and (final or time.monotonic() - self._last_flush >= self.flush_every_s):
+        if self._dirty and (final or self._clock() - self._last_flush >= self.flush_every_s):
             self._flush()
             self.flushes += 1
-            self._last_flush, self._dirty = time.monotonic(), False
+            self._last_flush, self._dirty = self._clock(), False
 
     def _run(self) -> None:
         while True:
-            wait = self.flush_every_s - (time.monotonic() - self._last_flush)
+            wait = self.flush_every_s - (self._clock() - self._last_flush)
             try:
                 item = self._q.get(timeout=max(wait, 0.0) if self._dirty else None)
             except queue.Empty:
