@@ -1,17 +1,27 @@
 #!/usr/bin/env python3
-"""Benchmark: ECU and plant cycle cost in process, kernel compile time, lockstep speed,
-real-time lateness. Prints JSON.
+"""Benchmark: every figure of issue 10 in one run. Prints JSON, writes it to ``--out``.
 
-    python scripts/bench.py [--cycles 3000] [--realtime-s 10] [--out bench.json]
+    python scripts/bench.py --realtime-s 60 --out docs/bench/bench.json
+    python scripts/bench_table.py docs/bench/bench.json      # the README's table
 
-``--realtime-s 0`` skips the real-time run. Timings on a shared 2-core machine are noisy: every
-figure is a median or a percentile of one run, and the filterpy comparison is measured in the
-same run on the same inputs. Nothing here is asserted.
+Measured: the ECU and plant cycle in process (ours and with filterpy's UKF), kernel compile
+cold/warm, ECU ready after start (warm cache), the cost of a dropped own echo on udp_multicast,
+real time vs lockstep stopping distance for the six scenarios (both modes over udp_multicast,
+which also gives lockstep as a multiple of real time), and the real-time soak: consecutive
+real-time stops from 50 m/s on ice (theta 4) until ``--realtime-s`` seconds have run.
+
+``--realtime-s 0`` skips the soak; ``--scenarios`` limits the comparison. The JSON records the
+machine (CPU model, cores, kernel preemption model), the load average before the run and the
+software versions. Timings on a shared machine are noisy: every figure is a median or a
+percentile of one run, and the filterpy comparison is measured in the same run on the same
+inputs. Nothing here is asserted.
 """
 
 from __future__ import annotations
 
 import argparse
+import gzip
+import importlib.metadata
 import json
 import os
 import platform
@@ -27,9 +37,12 @@ import numpy as np
 from filterpy.kalman import JulierSigmaPoints, UnscentedKalmanFilter
 
 from abs_bench import dbc
+from abs_bench.bus import BusConfig, open_bus, resolve
 from abs_bench.codec import Codec
 from abs_bench.kernels import observer_f, observer_g, pack_vehicle
 from abs_bench.params import ObserverParams
+from abs_bench.port import Port
+from abs_bench.protocol import BenchState, EcuStatusState
 from abs_bench.scenario import BUILTIN
 from ecu_app import ukf as ukf_mod
 from ecu_app.core import CycleInput
@@ -219,9 +232,26 @@ def compile_times() -> dict[str, object]:
     return res
 
 
+SOAK_SCENARIO = """\
+name = "soak_low_mu_50"
+description = "real-time soak: a long stop on ice from 50 m/s"
+duration_s = 120.0
+
+[plant]
+theta = 4.0
+v0_mps = 50.0
+"""
+SIX = ("high_mu", "low_mu", "inclination", "sigma0_plus20", "mu_jump_down", "mu_jump_up")
+VERSIONED = ("abs-bench", "python-can", "cantools", "numpy", "numba", "scipy", "filterpy")
+
+
+def _port() -> int:
+    return random.randrange(50000, 60000)
+
+
 def sil(mode: str, scenario: str, extra: list[str]) -> dict[str, Any]:
+    """One ``abs-bench sil`` run on a private udp_multicast port; its summary.json."""
     out = Path(tempfile.mkdtemp(prefix="abs-bench-"))
-    port = random.randrange(46000, 47000)
     cmd = [
         sys.executable,
         "-m",
@@ -234,37 +264,270 @@ def sil(mode: str, scenario: str, extra: list[str]) -> dict[str, Any]:
         "--out",
         str(out),
         "--quiet",
+        "--no-plots",
+        "--interface",
+        "udp_multicast",
+        "--ignore-can-config",
         "--bus-option",
-        f"port={port}",
+        f"port={_port()}",
         *extra,
     ]
-    subprocess.run(cmd, check=True, capture_output=True)
+    p = subprocess.run(cmd, capture_output=True, text=True)
+    if not (out / "summary.json").exists():
+        raise SystemExit(f"bench: sil failed ({p.returncode}): {p.stderr.strip()[-500:]}")
     return dict(json.loads((out / "summary.json").read_text()))
 
 
-def realtime(duration_s: float) -> dict[str, object]:
-    s = sil("realtime", "low_mu", ["--duration", str(duration_s)])
+def _lat(d: dict[str, Any] | None) -> dict[str, Any]:
+    d = d or {}
+    return {k: d.get(k) for k in ("count", "p50_us", "p99_us", "p999_us", "max_us")}
+
+
+def run_facts(s: dict[str, Any]) -> dict[str, Any]:
+    """What the bench keeps of one real-time run."""
     t = s["timing"]
+    ecu = t.get("ecu") or {}
+    v = s.get("realtime_verdict") or {}
     return {
-        "scenario": "low_mu",
         "cycles": s["cycles"],
-        "late_command_share": s["late_command_share"],
-        "late": s["late_commands"],
-        "missing": s["missing_commands"],
-        "rtt_us": t["plant"]["rtt_us"],
-        "ecu_compute_us": t["ecu"].get("compute_us"),
-        "stopping_distance_m": s["stopping_distance_m"],
+        "late": t["plant"]["late"],
+        "missing": t["plant"]["missing"],
+        "late_missing_share": s["late_command_share"],
+        "failsafe_events": len(ecu.get("failsafe_events") or []),
+        "fallback_events": len(t["plant"].get("fallback_events") or []),
+        "verdict": s.get("realtime"),
+        "reasons": v.get("reasons"),
+        "rtt_us": _lat(t["plant"]["rtt_us"]),
+        "ecu_compute_us": _lat(ecu.get("compute_us")),
+        "stopping_distance_m": s.get("stopping_distance_m"),
+        "plant_process": t["plant"].get("process"),
+        "ecu_process": ecu.get("process"),
+        "own_echo": {"plant": t["plant"].get("own_echo"), "ecu": ecu.get("own_echo")},
     }
+
+
+def soak(realtime_s: float, sched: list[str]) -> dict[str, Any]:
+    """Real-time stops from 50 m/s on ice, one after another, until ``realtime_s`` have run.
+
+    One stop lasts about 17 s, so a 60 s soak is several runs, the last one cut by
+    ``--duration``. Counts are summed; a percentile of the whole soak is not recoverable from
+    the runs' summaries, so the worst run's p99 and the cycle-weighted mean of the p50s are given.
+    """
+    d = Path(tempfile.mkdtemp(prefix="abs-bench-soak-"))
+    scn = d / "soak_low_mu_50.toml"
+    scn.write_text(SOAK_SCENARIO)
+    runs: list[dict[str, Any]] = []
+    left = realtime_s
+    while left > 0.05:
+        s = sil("realtime", str(scn), ["--duration", f"{min(left, 120.0):.3f}", *sched])
+        f = run_facts(s)
+        f["finished_stop"] = s.get("stopping_distance_m") is not None
+        runs.append(f)
+        left -= f["cycles"] * 1e-3
+        if not f["cycles"]:
+            break
+    cycles = sum(r["cycles"] for r in runs)
+    lm = sum(r["late"] + r["missing"] for r in runs)
+
+    def wmean(key: str, q: str) -> float | None:
+        xs = [(r[key][q], r["cycles"]) for r in runs if r[key].get(q) is not None]
+        return round(sum(x * n for x, n in xs) / sum(n for _, n in xs), 1) if xs else None
+
+    def worst(key: str, q: str) -> float | None:
+        xs = [r[key][q] for r in runs if r[key].get(q) is not None]
+        return round(max(xs), 1) if xs else None
+
+    return {
+        "scenario": "v0 50 m/s, theta 4 (ice), consecutive stops",
+        "scheduling_args": sched,
+        "seconds": round(cycles * 1e-3, 3),
+        "runs": len(runs),
+        "cycles": cycles,
+        "late_missing": lm,
+        "late_missing_share": lm / cycles if cycles else None,
+        "failsafe_events": sum(r["failsafe_events"] for r in runs),
+        "fallback_events": sum(r["fallback_events"] for r in runs),
+        "held_runs": sum(r["verdict"] == "held" for r in runs),
+        "rtt_p50_us_weighted": wmean("rtt_us", "p50_us"),
+        "rtt_p99_us_worst": worst("rtt_us", "p99_us"),
+        "ecu_compute_p50_us_weighted": wmean("ecu_compute_us", "p50_us"),
+        "ecu_compute_p99_us_worst": worst("ecu_compute_us", "p99_us"),
+        "per_run": runs,
+    }
+
+
+def modes(scenarios: list[str], sched: list[str]) -> dict[str, Any]:
+    """Each scenario in lockstep and in real time over udp_multicast: distances and speed."""
+    rows: list[dict[str, Any]] = []
+    for name in scenarios:
+        print(f"bench: {name} lockstep + real time ...", file=sys.stderr)
+        lock = sil("lockstep", name, sched)
+        rt = sil("realtime", name, sched)
+        dl, dr = lock.get("stopping_distance_m"), rt.get("stopping_distance_m")
+        rows.append(
+            {
+                "scenario": name,
+                "lockstep_m": dl,
+                "realtime_m": dr,
+                "diff_pct": round(100 * (dr - dl) / dl, 3) if dl and dr is not None else None,
+                "lockstep_realtime_factor": lock.get("realtime_factor"),
+                "lockstep_wall_s": lock.get("wall_time_s"),
+                "realtime_verdict": rt.get("realtime"),
+                "realtime_late_missing_share": rt.get("late_command_share"),
+            }
+        )
+    diffs = [abs(r["diff_pct"]) for r in rows if r["diff_pct"] is not None]
+    factors = [r["lockstep_realtime_factor"] for r in rows if r["lockstep_realtime_factor"]]
+    return {
+        "scenarios": rows,
+        "max_abs_diff_pct": max(diffs) if diffs else None,
+        "lockstep_realtime_factor_min": min(factors) if factors else None,
+        "lockstep_realtime_factor_median": float(np.median(factors)) if factors else None,
+    }
+
+
+def ecu_ready_after_start(sched: list[str]) -> dict[str, Any]:
+    """Wall time from starting ``python -m ecu_app`` to its ``Ready`` on ABS_EcuStatus.
+
+    The bench plays the plant's handshake (``WaitingForEcu`` every 10 ms) on a private port.
+    The kernels come from the cache the earlier steps warmed, so this is the warm start.
+    """
+    port = _port()
+    resolved = resolve(
+        BusConfig("udp_multicast", None, None, None, True, {"port": port, "hop_limit": 0})
+    )
+    codec = Codec()
+    run_id = 42
+    bus = open_bus(resolved)
+    argv = [
+        sys.executable,
+        "-m",
+        "ecu_app",
+        "--interface",
+        "udp_multicast",
+        "--ignore-can-config",
+        "--bus-option",
+        f"port={port}",
+        "--max-runs",
+        "1",
+        *sched,
+    ]
+    ctrl = {"BenchCtrl_Lockstep": 1, "BenchCtrl_RunId": run_id, "BenchCtrl_Step": 0}
+    t0 = time.perf_counter()
+    proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    ready_s = None
+    try:
+        next_send = t0
+        while time.perf_counter() - t0 < 60.0 and ready_s is None:
+            if time.perf_counter() >= next_send:
+                state = int(BenchState.WAITING_FOR_ECU)
+                bus.send(codec.encode(dbc.BENCH_CTRL, {**ctrl, "BenchCtrl_State": state}))
+                next_send += 0.01
+            msg = bus.recv(0.002)
+            if msg is None or msg.arbitration_id != codec.spec(dbc.ECU_STATUS).frame_id:
+                continue
+            sig = codec.decode(msg).signals
+            if int(sig["EcuStatus_RunId"]) == run_id and int(sig["EcuStatus_State"]) >= int(
+                EcuStatusState.READY
+            ):
+                ready_s = time.perf_counter() - t0
+        aborted = int(BenchState.ABORTED)
+        bus.send(codec.encode(dbc.BENCH_CTRL, {**ctrl, "BenchCtrl_State": aborted}))
+    finally:
+        proc.terminate()
+        proc.wait(timeout=10)
+        bus.shutdown()
+    return {"ready_after_start_s": None if ready_s is None else round(ready_s, 3)}
+
+
+def own_echo_cost(n: int = 2000) -> dict[str, Any]:
+    """Receiving and dropping one's own frame on udp_multicast (Port.recv), in process.
+
+    The frames are sent first and then received with non-blocking calls, so the time is the
+    receive path alone: select, recvmsg, python-can's unpack into a Message, the ID check.
+    """
+    port = _port()
+    resolved = resolve(
+        BusConfig("udp_multicast", None, None, None, True, {"port": port, "hop_limit": 0})
+    )
+    codec = Codec()
+    bus = open_bus(resolved)
+    try:
+        p = Port(bus, resolved, codec, "Plant")
+        ws = codec.encode(dbc.WHEEL_SPEED, {"WheelSpeed_Omega": 90.0}, counter=0)
+        got = 0
+        for _ in range(n // 100):
+            for _ in range(100):
+                bus.send(ws)
+            time.sleep(0.005)
+            while p.recv(0.0) is not None:
+                got += 1
+        rep = p.echo_report()
+    finally:
+        bus.shutdown()
+    return {**rep, "other_frames": got}
+
+
+def machine() -> dict[str, Any]:
+    model = platform.processor()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    preempt = None
+    try:
+        with gzip.open("/proc/config.gz", "rt") as f:
+            cfg = f.read()
+        preempt = [
+            x
+            for x in ("PREEMPT_RT", "PREEMPT", "PREEMPT_VOLUNTARY", "PREEMPT_NONE")
+            if f"CONFIG_{x}=y" in cfg
+        ]
+    except OSError:
+        pass
+    return {
+        "cpu_model": model,
+        "cores": os.cpu_count(),
+        "cores_allowed": len(os.sched_getaffinity(0)),
+        "kernel": f"{platform.release()} {platform.version()}",
+        "kernel_preemption": preempt,
+        "python": platform.python_version(),
+        "root": os.geteuid() == 0,
+    }
+
+
+def versions() -> dict[str, str | None]:
+    out: dict[str, str | None] = {}
+    for name in VERSIONED:
+        try:
+            out[name] = importlib.metadata.version(name)
+        except importlib.metadata.PackageNotFoundError:
+            out[name] = None
+    return out
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--cycles", type=int, default=3000)
-    ap.add_argument("--realtime-s", type=float, default=10.0)
+    ap.add_argument("--realtime-s", type=float, default=60.0)
+    ap.add_argument(
+        "--scenarios",
+        default=",".join(SIX),
+        help="comma list for real time vs lockstep ('' skips; default the six)",
+    )
+    ap.add_argument("--rt-priority", type=int, help="passed to every sil run (SCHED_FIFO)")
     ap.add_argument("--out", type=Path)
     a = ap.parse_args()
-    res: dict[str, object] = {
-        "machine": {"python": platform.python_version(), "cpus": os.cpu_count()}
+    sched = [] if a.rt_priority is None else ["--rt-priority", str(a.rt_priority)]
+    res: dict[str, Any] = {
+        "created_unix": round(time.time(), 1),
+        "command": " ".join(["scripts/bench.py", *sys.argv[1:]]),
+        "machine": machine(),
+        "load_average_before": list(os.getloadavg()),
+        "versions": versions(),
     }
     print("bench: kernel compile cold/warm ...", file=sys.stderr)
     res["compile"] = compile_times()
@@ -280,20 +543,20 @@ def main() -> int:
     res["ecu_stages"] = ecu_stages(a.cycles)
     print("bench: UKF step vs filterpy ...", file=sys.stderr)
     res["ukf_step"] = ukf_vs_filterpy(min(a.cycles, 2000))
-    print("bench: lockstep sil high_mu ...", file=sys.stderr)
-    s = sil("lockstep", "high_mu", [])
-    res["lockstep"] = {
-        "scenario": "high_mu",
-        "cycles": s["cycles"],
-        "wall_time_s": s["wall_time_s"],
-        "realtime_factor": s["realtime_factor"],
-    }
+    print("bench: own echo cost, ECU ready after start ...", file=sys.stderr)
+    res["own_echo"] = own_echo_cost()
+    res["ecu_start"] = ecu_ready_after_start(sched)
+    names = [x for x in a.scenarios.split(",") if x]
+    if names:
+        res["modes"] = modes(names, sched)
     if a.realtime_s > 0:
-        print(f"bench: realtime sil low_mu for {a.realtime_s} s ...", file=sys.stderr)
-        res["realtime"] = realtime(a.realtime_s)
+        print(f"bench: real-time soak for {a.realtime_s} s ...", file=sys.stderr)
+        res["realtime"] = soak(a.realtime_s, sched)
+    res["load_average_after"] = list(os.getloadavg())
     text = json.dumps(res, indent=2)
     print(text)
     if a.out:
+        a.out.parent.mkdir(parents=True, exist_ok=True)
         a.out.write_text(text + "\n")
     return 0
 

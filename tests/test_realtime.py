@@ -449,3 +449,45 @@ def test_short_realtime_sil_has_verdict_and_scheduling_record(
     if len(cpus) >= 2:
         assert procs["plant"]["pinned"] and procs["ecu"]["pinned"]
         assert set(procs["plant"]["affinity"]).isdisjoint(procs["ecu"]["affinity"])
+
+
+# ---------------------------------------------------------------------------- the README table
+def _bench_table() -> Any:
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(
+        "bench_table", Path(__file__).resolve().parent.parent / "scripts" / "bench_table.py"
+    )
+    assert spec is not None and spec.loader is not None
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_bench_table_quotes_the_json_and_never_invents_a_figure() -> None:
+    bt = _bench_table()
+    b = {
+        "machine": {"cpu_model": "CPU X", "cores": 2, "kernel": "6.1 #1"},
+        "load_average_before": [0.1, 0.2, 0.3],
+        "in_process": {
+            "ours": {"ecu_cycle": {"p50_us": 35.0, "p99_us": 120.0}, "plant_cycle": {"p50_us": 30}},
+            "ecu_cycle_ratio_p50": 12.5,
+        },
+        "realtime": {
+            "seconds": 60.0,
+            "late_missing_share": 0.0005,
+            "failsafe_events": 0,
+            "fallback_events": 0,
+            "rtt_p99_us_worst": 390.0,
+        },
+    }
+    got = {fig: (measured, ok) for fig, _, measured, ok in bt.rows(b)}
+    ecu = next(v for k, v in got.items() if k.startswith("ECU cycle in process"))
+    assert ecu == ("35 / 120 µs", False)  # p99 over its target: not met
+    assert next(v for k, v in got.items() if k.startswith("real time over")) == (
+        "0.050 %, 0, 0, 390 µs",
+        True,
+    )
+    assert next(v for k, v in got.items() if k.startswith("ECU ready")) == ("not measured", None)
+    md = bt.markdown(b)
+    assert "CPU X" in md and "0.10, 0.20, 0.30" in md and "| **no** |" in md

@@ -1,0 +1,153 @@
+#!/usr/bin/env python3
+"""The README's timing table from a ``scripts/bench.py`` JSON, so no number is typed by hand.
+
+    python scripts/bench_table.py docs/bench/bench.json > table.md
+
+Each row: the figure, the issue-10 target, the measured value and whether it is met. A figure
+the JSON lacks (a step skipped) is shown as "not measured", never as met.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+Row = tuple[str, str, str, bool | None]
+
+
+def get(d: Any, path: str) -> Any:
+    """``d["a"]["b"]`` for ``"a.b"``; None where a key is missing."""
+    for key in path.split("."):
+        if not isinstance(d, dict) or key not in d:
+            return None
+        d = d[key]
+    return d
+
+
+def _num(v: Any, fmt: str = ".0f", unit: str = "") -> str:
+    return "n/a" if v is None else f"{v:{fmt}}{unit}"
+
+
+def _all(*xs: Any) -> bool:
+    return all(x is not None for x in xs)
+
+
+def rows(b: dict[str, Any]) -> list[Row]:
+    """The figures of issue 10, in its order."""
+    out: list[Row] = []
+
+    def row(figure: str, target: str, need: list[Any], text: Callable[[], str], ok: Any) -> None:
+        if not _all(*need):
+            out.append((figure, target, "not measured", None))
+        else:
+            out.append((figure, target, text(), bool(ok())))
+
+    p50, p99 = (
+        get(b, "in_process.ours.ecu_cycle.p50_us"),
+        get(b, "in_process.ours.ecu_cycle.p99_us"),
+    )
+    row(
+        "ECU cycle in process (decode + E2E + supervision + UKF + control + encode), p50 / p99",
+        "≤ 40 / ≤ 100 µs",
+        [p50, p99],
+        lambda: f"{p50:.0f} / {p99:.0f} µs",
+        lambda: p50 <= 40 and p99 <= 100,
+    )
+    ratio = get(b, "in_process.ecu_cycle_ratio_p50")
+    row(
+        "the same cycle with filterpy's UKF, same run (p50 ratio)",
+        "≥ 10× slower",
+        [ratio],
+        lambda: f"{ratio:.1f}× slower",
+        lambda: ratio >= 10,
+    )
+    plant = get(b, "in_process.ours.plant_cycle.p50_us")
+    row(
+        "plant cycle (10 sub-steps + sensors + encode + record), p50",
+        "≤ 40 µs",
+        [plant],
+        lambda: f"{plant:.0f} µs",
+        lambda: plant <= 40,
+    )
+    share, fs = get(b, "realtime.late_missing_share"), get(b, "realtime.failsafe_events")
+    fb, rtt99 = get(b, "realtime.fallback_events"), get(b, "realtime.rtt_p99_us_worst")
+    row(
+        f"real time over udp_multicast, {_num(get(b, 'realtime.seconds'))} s of 50 m/s stops on "
+        "ice: late+missing, fail-safe, fallback, RTT p99 (worst run)",
+        "≤ 0.1 %, 0, 0, ≤ 400 µs",
+        [share, fs, fb, rtt99],
+        lambda: f"{100 * share:.3f} %, {fs}, {fb}, {rtt99:.0f} µs",
+        lambda: share <= 0.001 and fs == 0 and fb == 0 and rtt99 <= 400,
+    )
+    c50 = get(b, "realtime.ecu_compute_p50_us_weighted")
+    c99 = get(b, "realtime.ecu_compute_p99_us_worst")
+    out.append(
+        (
+            "ECU compute in that soak, p50 (weighted) / p99 (worst run)",
+            "—",
+            f"{_num(c50)} / {_num(c99)} µs" if _all(c50, c99) else "not measured",
+            None,
+        )
+    )
+    diff, n = get(b, "modes.max_abs_diff_pct"), len(get(b, "modes.scenarios") or [])
+    row(
+        f"real-time vs lockstep stopping distance, {n} scenarios (largest difference)",
+        "within 0.5 %",
+        [diff],
+        lambda: f"{diff:.2f} %",
+        lambda: diff <= 0.5,
+    )
+    fmin = get(b, "modes.lockstep_realtime_factor_min")
+    fmed = get(b, "modes.lockstep_realtime_factor_median")
+    row(
+        "lockstep over udp_multicast, as a multiple of real time (slowest / median scenario)",
+        "≥ 5×",
+        [fmin, fmed],
+        lambda: f"{fmin:.1f}× / {fmed:.1f}×",
+        lambda: fmin >= 5,
+    )
+    ready = get(b, "ecu_start.ready_after_start_s")
+    row(
+        "ECU ready after start, warm cache",
+        "≤ 3 s",
+        [ready],
+        lambda: f"{ready:.2f} s",
+        lambda: ready <= 3,
+    )
+    return out
+
+
+def header(b: dict[str, Any]) -> list[str]:
+    m = b.get("machine") or {}
+    load = b.get("load_average_before") or []
+    vers = ", ".join(f"{k} {v}" for k, v in (b.get("versions") or {}).items() if v)
+    return [
+        f"Measured by `{b.get('command', 'scripts/bench.py')}` on {m.get('cpu_model')}, "
+        f"{m.get('cores')} cores, kernel {m.get('kernel', '?').split()[0]} "
+        f"(preemption {', '.join(m.get('kernel_preemption') or ['unknown'])}); load average "
+        f"before the run {', '.join(f'{x:.2f}' for x in load) or 'n/a'}; {vers}.",
+    ]
+
+
+def markdown(b: dict[str, Any]) -> str:
+    lines = [*header(b), "", "| figure | target | measured | met |", "|---|---|---|---|"]
+    for fig, target, measured, ok in rows(b):
+        met = "—" if ok is None else ("yes" if ok else "**no**")
+        lines.append(f"| {fig} | {target} | {measured} | {met} |")
+    return "\n".join(lines) + "\n"
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("json", type=Path, help="the output of scripts/bench.py --out")
+    a = ap.parse_args()
+    sys.stdout.write(markdown(json.loads(a.json.read_text(encoding="utf-8"))))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
