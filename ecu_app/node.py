@@ -33,6 +33,7 @@ from .session import RECOVER_CYCLES, EcuSession
 log = logging.getLogger(__name__)
 
 OVERDUE_FRACTION = 0.8  # of a cycle: when EcuSession.on_idle runs an incomplete cycle
+POLL_WINDOW_S = 0.0005  # real time: how long after a cycle's expected frames to keep polling
 
 
 class EcuNode:
@@ -67,6 +68,8 @@ class EcuNode:
         self.wall = wall
         self._stop = False
         self._last_status = -1.0
+        self._last_sensor_ts: float | None = None  # receive time of the newest sensor frame
+        self._sensor_ids = frozenset(self.codec.spec(n).frame_id for n in self.session.needed)
         self.reports: list[dict[str, Any]] = []
 
     @property
@@ -147,15 +150,25 @@ class EcuNode:
     def _wait_s(self) -> float:
         """How long the next receive may sleep.
 
-        Real time with a cycle half in: until shortly before that cycle is overdue, then
-        polls (``realtime.recv_timeout``); the missing frame wakes the receive anyway.
+        Real time, running: the next cycle's frames are due one period after the last ones;
+        the loop sleeps until shortly before that and then polls (``realtime.recv_timeout``),
+        so a frame is taken when it lands instead of after a wake-up; past the poll window it
+        sleeps again. With a cycle half in, it polls for the rest during the window, then
+        sleeps until shortly before that cycle is overdue.
         Otherwise 50 ms, which only paces the status frame and the stop flag.
         """
         s, p = self.session, self.session.pending
-        if p is None or s.lockstep:
+        if s.lockstep or s.state != EcuStatusState.RUNNING:
             return 0.05
-        left = p.t_first + OVERDUE_FRACTION * s.dt - self.wall()
-        return realtime.recv_timeout(left)
+        now = self.wall()
+        if p is not None:  # the rest of the cycle is microseconds behind: poll for it
+            if now - p.t_first < POLL_WINDOW_S:
+                return 0.0
+            return realtime.recv_timeout(p.t_first + OVERDUE_FRACTION * s.dt - now)
+        if self._last_sensor_ts is None:
+            return 0.05
+        due = self._last_sensor_ts + s.dt - now
+        return realtime.recv_timeout(due) if due > -POLL_WINDOW_S else 0.05
 
     def _loop(self) -> int:
         s = self.session
@@ -168,6 +181,9 @@ class EcuNode:
                 if not s.lockstep:  # take the whole backlog, so the newest cycle wins
                     batch += self.port.drain()
                 batch = [m for m in batch if not m.is_error_frame]
+                for m in batch:
+                    if m.arbitration_id in self._sensor_ids and m.timestamp:
+                        self._last_sensor_ts = m.timestamp
                 self._send(s.on_batch(batch, now))
             else:
                 self._send(s.on_idle(now))
