@@ -51,6 +51,12 @@ def add_subparser(subparsers: Any) -> None:
     sp.add_argument("--strategy", choices=STRATEGIES, default="ukf", help="default ukf")
     add_realtime_args(sp, pair=True)
     add_bus_args(sp)
+    sp.add_argument(
+        "--observability",
+        action="store_true",
+        help="after the run, analyse where the observer can know v_x (observability.csv, "
+        "fig_observability.png, an entry in summary.json)",
+    )
     sp.set_defaults(func=cmd_sil)
 
 
@@ -167,5 +173,10 @@ def cmd_sil(a: argparse.Namespace) -> int:
     )
     rundir.write_summary(p.out, summary)
     figures(p.out, a.no_plots)
+    if a.observability:
+        from .. import observability as obs
+
+        obs.write_outputs(p.out, obs.analyse_run(p.out), plot=not a.no_plots)
+        summary = rundir.read_summary(p.out)
     print(format_summary(summary, p.out))
     return rc
