@@ -69,6 +69,7 @@ class EcuNode:
         self._stop = False
         self._last_status = -1.0
         self._last_sensor_ts: float | None = None  # receive time of the newest sensor frame
+        self._poll_ahead = False
         self._sensor_ids = frozenset(self.codec.spec(n).frame_id for n in self.session.needed)
         self.reports: list[dict[str, Any]] = []
 
@@ -139,6 +140,10 @@ class EcuNode:
         if line:
             self._say(line)
         self.process = applied.report()
+        # polling ahead of the frames pays under SCHED_FIFO; under the normal scheduler the
+        # CPU it burns costs the process its wake-up preference on a busy machine
+        self._poll_ahead = self.process["policy"] != "SCHED_OTHER"
+        self.process["polls_ahead_of_frames"] = self._poll_ahead
         try:
             with realtime.gc_quiet(self.policy.gc_freeze):
                 self.process["gc_enabled_in_loop"] = gc.isenabled()
@@ -150,11 +155,11 @@ class EcuNode:
     def _wait_s(self) -> float:
         """How long the next receive may sleep.
 
-        Real time, running: the next cycle's frames are due one period after the last ones;
-        the loop sleeps until shortly before that and then polls (``realtime.recv_timeout``),
-        so a frame is taken when it lands instead of after a wake-up; past the poll window it
-        sleeps again. With a cycle half in, it polls for the rest during the window, then
-        sleeps until shortly before that cycle is overdue.
+        Real time, running, under a real-time policy: the next cycle's frames are due one
+        period after the last ones; the loop sleeps until shortly before that and then polls
+        (``realtime.recv_timeout``), so a frame is taken when it lands instead of after a
+        wake-up; past the poll window it sleeps again. With a cycle half in, it polls for the
+        rest during the window, then sleeps until shortly before that cycle is overdue.
         Otherwise 50 ms, which only paces the status frame and the stop flag.
         """
         s, p = self.session, self.session.pending
@@ -165,7 +170,7 @@ class EcuNode:
             if now - p.t_first < POLL_WINDOW_S:
                 return 0.0
             return realtime.recv_timeout(p.t_first + OVERDUE_FRACTION * s.dt - now)
-        if self._last_sensor_ts is None:
+        if self._last_sensor_ts is None or not self._poll_ahead:
             return 0.05
         due = self._last_sensor_ts + s.dt - now
         return realtime.recv_timeout(due) if due > -POLL_WINDOW_S else 0.05
