@@ -2,7 +2,8 @@
 
 It serves one manoeuvre after another until stopped, starting fresh whenever the plant
 announces a new run, and writes each run's report (supervision, timing, fail-safe events) to
-``report_path`` when one is given.
+``report_path`` when one is given. It runs under the scheduling of its ``RealtimePolicy`` with
+the GC frozen after set-up (``abs_bench.realtime``), and its report records what was in force.
 """
 
 from __future__ import annotations

@@ -4,7 +4,10 @@ The bus and the clock are injected; the protocol is ``PlantSession`` and the phy
 ``PlantCore``. Lockstep advances to step k+1 only when the command answering step k has
 arrived (or a timeout passed), so a run is deterministic. Real time ticks on absolute 1 ms
 deadlines and uses the newest command, as a hardware rig would, counting the ticks whose answer
-was late or missing.
+was late or missing; it sleeps until shortly before each deadline and then polls, writes the
+trace and ``truth.csv`` in the slack after the cycle's answer, and runs under the scheduling of
+``PlantOptions.policy`` with the GC frozen (``abs_bench.realtime``). The summary records the
+scheduling in force and the real-time verdict.
 """
 
 from __future__ import annotations

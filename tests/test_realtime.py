@@ -491,3 +491,37 @@ def test_bench_table_quotes_the_json_and_never_invents_a_figure() -> None:
     assert next(v for k, v in got.items() if k.startswith("ECU ready")) == ("not measured", None)
     md = bt.markdown(b)
     assert "CPU X" in md and "0.10, 0.20, 0.30" in md and "| **no** |" in md
+
+
+def test_ecu_sleeps_then_polls_around_the_frames_it_expects() -> None:
+    from abs_bench.protocol import EcuStatusState
+    from ecu_app.node import EcuNode
+    from ecu_app.session import _Pending
+
+    now = 1000.0
+    channel = "abs-bench-wait-test"
+    bus = can.Bus(interface="virtual", channel=channel)
+    try:
+        node = EcuNode(
+            bus, resolve(BusConfig("virtual", channel, ignore_config=True)), wall=lambda: now
+        )
+        s = node.session
+        assert node._wait_s() == 0.05  # idle
+        s.state, s.lockstep = EcuStatusState.RUNNING, True
+        assert node._wait_s() == 0.05  # lockstep: no timer at all
+        s.lockstep = False
+        s.pending = _Pending(3, 3, now - 0.0001)
+        assert node._wait_s() == 0.0  # the rest of the cycle is about to land: poll
+        s.pending = _Pending(3, 3, now - 0.00051)
+        assert node._wait_s() == pytest.approx(0.8 * s.dt - 0.00051 - realtime.SPIN_S)
+        s.pending = None
+        node._last_sensor_ts = now - 0.0005
+        assert node._wait_s() == 0.05  # normal scheduling: sleep until the frames wake it
+        node._poll_ahead = True
+        assert node._wait_s() == pytest.approx(s.dt - 0.0005 - realtime.SPIN_S)
+        node._last_sensor_ts = now - 0.0012
+        assert node._wait_s() == 0.0  # due (or a little late): poll
+        node._last_sensor_ts = now - 0.003
+        assert node._wait_s() == 0.05  # long overdue: sleep again
+    finally:
+        bus.shutdown()
