@@ -154,6 +154,10 @@ class Port:
             else None,
         }
 
+    def reset_echo_stats(self) -> None:
+        """Start counting own echoes afresh (an ECU reports them per run)."""
+        self.own_echoes, self.own_echo_s, self._echo_polls = 0, 0.0, 0
+
     def drain(self) -> list[can.Message]:
         """Every frame already queued, without blocking (a real-time backlog)."""
         out: list[can.Message] = []

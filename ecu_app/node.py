@@ -99,8 +99,9 @@ class EcuNode:
                 **s.report(),
                 "faults": self.faults.summary() if self.faults else None,
                 "process": self.process,
-                "own_echo": self.port.echo_report(),
+                "own_echo": self.port.echo_report(s.cycles * s.dt or None),
             }
+            self.port.reset_echo_stats()
             self.reports.append(rep)
             c = rep["compute_us"]
             self._say(
