@@ -4,10 +4,12 @@ The bus and the clock are injected; the protocol is ``PlantSession`` and the phy
 ``PlantCore``. Lockstep advances to step k+1 only when the command answering step k has
 arrived (or a timeout passed), so a run is deterministic. Real time ticks on absolute 1 ms
 deadlines and uses the newest command, as a hardware rig would, counting the ticks whose answer
-was late or missing; it sleeps until shortly before each deadline and then polls, writes the
-trace and ``truth.csv`` in the slack after the cycle's answer, and runs under the scheduling of
-``PlantOptions.policy`` with the GC frozen (``abs_bench.realtime``). The summary records the
-scheduling in force and the real-time verdict.
+was late or missing; it sleeps until shortly before each deadline and then polls.
+
+Both modes write the trace and ``truth.csv`` in the loop's slack (real time: after the cycle's
+answer; lockstep: while the ECU computes it), never on a thread whose GIL the loop would wait
+for, and run under ``PlantOptions.policy`` with the GC frozen (``abs_bench.realtime``). The
+summary records the scheduling in force and the real-time verdict.
 """
 
 from __future__ import annotations
@@ -43,6 +45,7 @@ from abs_bench.trace import TraceRecorder
 from .session import PlantSession
 
 PUMP_MARGIN_S = 0.0001  # writing in the slack stops this long before the polling starts
+LOCKSTEP_PUMP_S = 0.00015  # lockstep: writing per cycle while the answer is computed, at most
 
 
 @dataclass
@@ -161,12 +164,11 @@ class PlantNode:
     def run(self) -> dict[str, Any]:
         self.out.mkdir(parents=True, exist_ok=True)
         label = self.resolved.channel if self.resolved.interface == "socketcan" else "vcan0"
-        # real time: the writers work in the loop's slack (no GIL shared with a thread)
-        threaded = self.lockstep
+        # the writers work in the loop's slack, never on a thread sharing the GIL with it
         self.port.trace = TraceRecorder(
-            [self.out / rundir.TRACE_LOG, *self.opt.extra_logs], label=label, threaded=threaded
+            [self.out / rundir.TRACE_LOG, *self.opt.extra_logs], label=label, threaded=False
         )
-        truth = rundir.TruthWriter(self.out / rundir.TRUTH_CSV, threaded=threaded)
+        truth = rundir.TruthWriter(self.out / rundir.TRUTH_CSV, threaded=False)
         self._pumps = (truth.pump, self.port.trace.pump)
         t_start_wall = self.wall()
         aborted: str | None = None
@@ -226,7 +228,10 @@ class PlantNode:
                 # wait for the answer unless none can come: frames lost, or ECU silent
                 # (then pace at real time, so a live ECU is not flooded into a backlog)
                 wait = self.opt.lockstep_timeout_s if sent and not s.cmd_timed_out else self.dt
-                self._recv_until(self.clock() + wait, s.answered)
+                t_wait = self.clock()
+                for pump in self._pumps:  # write while the ECU computes its answer
+                    pump(t_wait + LOCKSTEP_PUMP_S, self.clock)
+                self._recv_until(t_wait + wait, s.answered)
             else:
                 self._recv_until(t0 + (k + 1) * self.dt)
             t_now = core.t_s if self.lockstep else s.t_of(self.wall())
