@@ -525,3 +525,41 @@ def test_ecu_sleeps_then_polls_around_the_frames_it_expects() -> None:
         assert node._wait_s() == 0.05  # long overdue: sleep again
     finally:
         bus.shutdown()
+
+
+def test_lockstep_run_says_the_verdict_does_not_apply_and_records_its_scheduling(
+    tmp_path: Path,
+) -> None:
+    import dataclasses
+    import uuid
+
+    from abs_bench.scenario import BUILTIN
+    from ecu_app.node import EcuNode
+    from plant_emulator.node import PlantNode, PlantOptions
+
+    channel = f"abs-bench-{uuid.uuid4().hex}"
+    resolved = resolve(BusConfig("virtual", channel, ignore_config=True))
+    plant_bus = can.Bus(interface="virtual", channel=channel)
+    ecu_bus = can.Bus(interface="virtual", channel=channel)
+    ecu = EcuNode(ecu_bus, resolved, max_runs=1)
+    th = threading.Thread(target=ecu.serve, name="abs-bench-ecu-test", daemon=True)
+    th.start()
+    try:
+        scn = dataclasses.replace(BUILTIN["high_mu"], duration_s=0.3)
+        opts = PlantOptions(mode="lockstep", progress=False, run_id=9)
+        s = PlantNode(plant_bus, resolved, scn, tmp_path / "run", opts).run()
+    finally:
+        ecu.stop()
+        th.join(timeout=10)
+        plant_bus.shutdown()
+        ecu_bus.shutdown()
+    assert (
+        s["realtime"] == "not applicable (lockstep)" and s["realtime_verdict"]["applies"] is False
+    )
+    p = s["timing"]["plant"]["process"]
+    assert p["policy"] == "SCHED_OTHER" and p["requested"] == {"cpu": None, "rt_priority": None}
+    assert p["gc_enabled_in_loop"] is False and gc.isenabled()
+    assert s["timing"]["plant"]["own_echo"]["own_echoes"] == 0  # virtual: no loop-back
+    lines = (tmp_path / "run" / TRUTH_CSV).read_text().splitlines()
+    assert len(lines) == s["cycles"] + 1  # header + every row, written from the slack
+    assert len(read_back(tmp_path / "run" / "trace.log")) > 3 * (s["cycles"] - 1)
