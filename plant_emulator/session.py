@@ -7,6 +7,12 @@ live bus and paces it; an in-process loop can drive it directly. One cycle is
 
 Fallback: while no valid command has come yet, or ``ABS_BrakeCmd`` has timed out, the plant
 applies the driver's demand, as a brake system whose ABS unit fell silent does.
+
+One plant, one ECU per bus: a frame of a plant message (the port drops this plant's own echoes,
+so it comes from another plant), an active ``ABS_EcuStatus`` of another run or of another
+strategy, or one sensor cycle answered twice raises :class:`BusConflictError` naming what the
+second node showed of itself, once the evidence repeats (``CONFLICT_EVIDENCE`` frames), so a
+single garbled frame is only counted.
 """
 
 from __future__ import annotations
@@ -21,14 +27,39 @@ import can
 
 from abs_bench import dbc
 from abs_bench.codec import Codec, Decoded
-from abs_bench.errors import FrameDecodeError
-from abs_bench.protocol import BenchState, EcuStatusState, Periods, cycle_of_echo, strategy_of
+from abs_bench.errors import BusError, FrameDecodeError
+from abs_bench.port import own_frame_ids
+from abs_bench.protocol import (
+    BenchState,
+    BrakeStatus,
+    EcuStatusState,
+    Periods,
+    cycle_of_echo,
+    strategy_of,
+)
 from abs_bench.rundir import EST_COLUMNS
 from abs_bench.scenario import Scenario
 from abs_bench.supervision import DEFAULT_TIMEOUT_FACTOR, Outcome, Supervisor
 from abs_bench.timing import LatencyStats
 
 from .core import PlantCore
+
+
+class BusConflictError(BusError):
+    """A second plant or a second ECU shares this bus: this run's data cannot be trusted.
+
+    TEMP: belongs in ``abs_bench.errors`` beside BusError; it lives here until it moves.
+    """
+
+
+#: Frames of evidence before a conflict stops the run (a single garbled frame only counts).
+CONFLICT_EVIDENCE = 3
+#: Sensor cycles answered twice within this many cycles make a second ECU.
+DUPLICATE_WINDOW = 64
+#: Two commands echoing one counter this close (in plant cycles) answer the same cycle.
+SAME_CYCLE = 8
+#: Receive timestamps this far from the manoeuvre clock are not the frame's own.
+MAX_STAMP_SKEW_S = 60.0
 
 _EST_SIGNALS = (
     ("vx_hat_mps", "EcuEstimate_VxHat"),
@@ -105,13 +136,24 @@ class PlantSession:
         self.decode_errors = 0
         self.running = False
         self.t0_epoch: float | None = None
+        self.stamps_replaced = 0
+        self._plant_ids = own_frame_ids(codec, "Plant")
+        # evidence of other nodes: kind -> frames seen; what they showed of themselves
+        self.conflicts: dict[str, int] = {}
+        self.strategies_seen: dict[str, int] = {}  # strategy -> EcuStatus frames for this run
+        self._by_echo: dict[int, tuple[int, bytes]] = {}  # echo -> (cycle, payload)
+        self._dup_cycles: list[int] = []
 
     # ------------------------------------------------------------------ time
     def t_of(self, epoch: float | None) -> float:
         """Manoeuvre time of an event: simulated in lockstep, wall clock in real time."""
         if self.lockstep or self.t0_epoch is None or not epoch:
             return self.core.t_s
-        return epoch - self.t0_epoch
+        t = epoch - self.t0_epoch
+        if abs(t - self.core.t_s) <= MAX_STAMP_SKEW_S:
+            return float(t)
+        self.stamps_replaced += 1  # NaN, inf or absurd: the manoeuvre's own clock instead
+        return self.core.t_s
 
     # ------------------------------------------------------------------ frames out
     def bench_ctrl(self, state: BenchState, step: int = 0) -> can.Message:
@@ -170,27 +212,107 @@ class PlantSession:
 
     # ------------------------------------------------------------------ frames in
     def on_frame(self, msg: can.Message) -> None:
-        """Take one received frame (another node's; error frames are the node's business)."""
+        """Take one received frame (another node's; error frames are the node's business).
+
+        Raises BusConflictError once a second plant or ECU is evident.
+        """
         try:
             d = self.codec.decode(msg)
         except FrameDecodeError:
             self.decode_errors += 1
             return
         name = d.spec.name
-        if name == dbc.BRAKE_CMD:
+        if msg.arbitration_id in self._plant_ids:
+            self._foreign_plant(d)
+        elif name == dbc.BRAKE_CMD:
             if self.running:
+                if d.crc_ok is not False:
+                    self._same_cycle_twice(msg, d)
                 self._command(msg, d)
         elif name == dbc.ECU_ESTIMATE:
             s = d.signals
             self.est = {col: float(s[sig]) for col, sig in _EST_SIGNALS}
             self.est_fresh = True
         elif name == dbc.ECU_STATUS:
+            self._ecu_status(d.signals)
+
+    # ------------------------------------------------------------------ other nodes
+    def _evidence(self, kind: str, what: str) -> None:
+        n = self.conflicts[kind] = self.conflicts.get(kind, 0) + 1
+        if n >= CONFLICT_EVIDENCE:
+            raise BusConflictError(f"run {self.run_id}: {what}")
+
+    def _ecus_seen(self) -> str:
+        if not self.strategies_seen:
+            return "no ABS_EcuStatus for this run yet"
+        return "ECUs announced for this run: " + ", ".join(
+            f"strategy {k} ({n} status frames)" for k, n in self.strategies_seen.items()
+        )
+
+    def _foreign_plant(self, d: Decoded) -> None:
+        """A plant message from another node (our own echoes never reach the session)."""
+        if d.crc_ok is False or not self.running:
+            self.conflicts["foreign_plant_frames_idle"] = (
+                self.conflicts.get("foreign_plant_frames_idle", 0) + 1
+            )
+            return
+        if d.spec.name == dbc.BENCH_CTRL:
             s = d.signals
-            if int(s["EcuStatus_RunId"]) == self.run_id and int(s["EcuStatus_State"]) >= int(
-                EcuStatusState.READY
-            ):
-                self.ecu_ready = True
-                self.ecu_strategy = strategy_of(int(s["EcuStatus_Strategy"]))
+            st = int(s["BenchCtrl_State"])
+            state = BenchState(st).name if 0 <= st < len(BenchState) else f"state {st}"
+            rid = s["BenchCtrl_RunId"]
+            who = f"a second plant on this bus (its ABS_BenchCtrl: run {rid}, {state})"
+        else:
+            who = f"a second plant on this bus (its {d.spec.name} frames)"
+        self._evidence("second_plant", f"{who} while this run is running")
+
+    def _ecu_status(self, s: dict[str, Any]) -> None:
+        rid, st = int(s["EcuStatus_RunId"]), int(s["EcuStatus_State"])
+        strategy = strategy_of(int(s["EcuStatus_Strategy"])) or f"#{s['EcuStatus_Strategy']}"
+        if st < int(EcuStatusState.READY):
+            return  # an idle ECU answers nobody
+        if rid != self.run_id:
+            if self.running:
+                self._evidence(
+                    "ecu_of_another_run",
+                    f"a second ECU (strategy {strategy}) is serving run {rid} on this bus; "
+                    f"{self._ecus_seen()}",
+                )
+            return
+        self.strategies_seen[strategy] = self.strategies_seen.get(strategy, 0) + 1
+        if self.ecu_strategy is None:
+            self.ecu_ready = True
+            self.ecu_strategy = strategy_of(int(s["EcuStatus_Strategy"]))
+        elif strategy != self.ecu_strategy:
+            self._evidence(
+                "second_strategy",
+                f"two ECUs answer this run: the first announced strategy {self.ecu_strategy}, "
+                f"a second ECU strategy {strategy}; {self._ecus_seen()}",
+            )
+
+    def _same_cycle_twice(self, msg: can.Message, d: Decoded) -> None:
+        """A single ECU answers each sensor cycle once: a second answer is a second ECU."""
+        k = self.core.k
+        s = d.signals
+        echo = int(s["BrakeCmd_EchoCounter"])
+        data = bytes(msg.data)
+        prev = self._by_echo.get(echo)
+        self._by_echo[echo] = (k, data)
+        if prev is None or k - prev[0] >= SAME_CYCLE:
+            return
+        self._dup_cycles = [c for c in self._dup_cycles if k - c < DUPLICATE_WINDOW] + [k]
+        self.conflicts["cycles_answered_twice"] = self.conflicts.get("cycles_answered_twice", 0) + 1
+        if len(self._dup_cycles) < CONFLICT_EVIDENCE:
+            return
+        st = int(s["BrakeCmd_Status"])
+        status = BrakeStatus(st).name if 0 <= st < len(BrakeStatus) else f"status {st}"
+        how = "identical copies" if prev[1] == data else "different commands"
+        raise BusConflictError(
+            f"run {self.run_id}: a second ECU answers on this bus: {len(self._dup_cycles)} of "
+            f"the last {DUPLICATE_WINDOW} sensor cycles were answered twice ({how}; the second "
+            f"ECU's ABS_BrakeCmd: counter {d.counter}, torque {s['BrakeCmd_Torque']:.0f} Nm, "
+            f"{status}); {self._ecus_seen()}"
+        )
 
     def _command(self, msg: can.Message, d: Decoded) -> None:
         verdict = self.sup.on_frame(msg, self.t_of(msg.timestamp), d)
@@ -273,4 +395,6 @@ class PlantSession:
             **self.timing.report(),
             "supervision": self.sup.summary(),
             "timeout_factor": self.timeout_factor,
+            "timestamps_replaced": self.stamps_replaced,
+            "bus_conflicts": {**self.conflicts, "ecu_strategies_seen": dict(self.strategies_seen)},
         }
