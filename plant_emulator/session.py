@@ -243,10 +243,16 @@ class PlantSession:
             raise BusConflictError(f"run {self.run_id}: {what}")
 
     def _ecus_seen(self) -> str:
-        if not self.strategies_seen:
+        """Who answered this run, as far as frames tell (twins cannot be told apart)."""
+        seen = self.strategies_seen
+        first = self.ecu_strategy
+        others = [k for k in seen if k != first]
+        if not seen:
             return "no ABS_EcuStatus for this run yet"
-        return "ECUs announced for this run: " + ", ".join(
-            f"strategy {k} ({n} status frames)" for k, n in self.strategies_seen.items()
+        if not others:
+            return f"every ABS_EcuStatus for this run says strategy {first} ({seen[first]} frames)"
+        return f"the run's ECU announced strategy {first}; the second ECU strategy " + ", ".join(
+            others
         )
 
     def _foreign_plant(self, d: Decoded) -> None:
@@ -286,8 +292,7 @@ class PlantSession:
         elif strategy != self.ecu_strategy:
             self._evidence(
                 "second_strategy",
-                f"two ECUs answer this run: the first announced strategy {self.ecu_strategy}, "
-                f"a second ECU strategy {strategy}; {self._ecus_seen()}",
+                f"a second ECU answers this run: {self._ecus_seen()}",
             )
 
     def _same_cycle_twice(self, msg: can.Message, d: Decoded) -> None:

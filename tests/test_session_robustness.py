@@ -259,7 +259,7 @@ def test_a_plant_answered_by_two_ecus_names_the_second() -> None:
     assert k == CONFLICT_EVIDENCE - 1
     msg = str(err.value)
     assert "different commands" in msg and "torque 3000 Nm" in msg
-    assert "strategy ukf" in msg and "strategy locked" in msg
+    assert "the run's ECU announced strategy ukf; the second ECU strategy locked" in msg
     assert isinstance(err.value, BusConflictError)
 
 
@@ -292,7 +292,7 @@ def test_one_repeated_or_frozen_command_is_only_counted() -> None:
 def test_two_ecu_strategies_for_one_run_stop_the_plant() -> None:
     plant = running_plant()
     plant.on_frame(ecu_status("ukf"))
-    with pytest.raises(BusConflictError, match="a second ECU strategy vref"):
+    with pytest.raises(BusConflictError, match="the second ECU strategy vref"):
         for _ in range(CONFLICT_EVIDENCE):
             plant.on_frame(ecu_status("vref"))
 
