@@ -71,6 +71,15 @@ MAX_TIME_S = 1e11
 #: A running run whose plant has sent nothing for this long (of ``now``) may be abandoned for a
 #: new announcement; longer than the plant's lockstep wait (2 s) so a slow plant keeps its ECU.
 STALE_RUN_S = 3.0
+RX_KINDS = (
+    "bench_ctrl",
+    "undecodable_bench_ctrl",
+    "unknown_id",
+    "not_consumed",
+    "no_run",
+    "before_first_counter",
+    "supervised",
+)
 
 
 def rolling_omega(op: ObserverParams) -> float:
@@ -139,6 +148,8 @@ class EcuSession:
         self.runs_done = 0
         self.last_outcome = ""
         self.now = 0.0  # the newest sane ``now``: stands in for a non-finite one
+        # every frame ever given to on_frame, by what became of it (the sum is the frames)
+        self.rx: dict[str, int] = dict.fromkeys(RX_KINDS, 0)
         self._reset_run()
 
     # ------------------------------------------------------------------ run lifecycle
@@ -202,6 +213,7 @@ class EcuSession:
             "omega_rolling_radps": round(self.omega_rolling, 3),
             "timestamps_replaced": self.stamps_replaced + self.times_replaced,
             "unexpected_errors": self.unexpected_errors,
+            "frames_in_since_start": dict(self.rx),  # every run of this process so far
             "bus_conflicts": {
                 "foreign_bench_ctrl_frames": self.foreign_bench_ctrl,
                 "foreign_run_ids": sorted(self.foreign_run_ids),
@@ -266,9 +278,18 @@ class EcuSession:
         if name is None:
             spec = self.codec.spec_for_id(frame.arbitration_id)
             name = spec.name if spec is not None else None
-        if name == dbc.BENCH_CTRL and d is not None:
+        rx = self.rx
+        if name == dbc.BENCH_CTRL:
+            if d is None:
+                rx["undecodable_bench_ctrl"] += 1
+                return []
+            rx["bench_ctrl"] += 1
             return self._bench_ctrl(d.signals, now)
-        if self.state == EcuStatusState.IDLE or name not in self.needed:
+        if name not in self.needed:
+            rx["unknown_id" if name is None else "not_consumed"] += 1
+            return []
+        if self.state == EcuStatusState.IDLE:
+            rx["no_run"] += 1
             return []
         self.t_seen = now
         ts = self._stamp(frame, now)
@@ -292,7 +313,9 @@ class EcuSession:
                     # same cycle; a repeat after that cycle already ran is only counted
                     known = self.pending is not None and self.pending.counter == counter
         if self.step < 0:
+            rx["before_first_counter"] += 1  # a corrupted frame before any cycle: no clock yet
             return out
+        rx["supervised"] += 1
         verdict = self.sup.on_frame(frame, self.clock.at(self.step, ts), d)
         self.state = EcuStatusState.RUNNING
         if not known or counter is None:

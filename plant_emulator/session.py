@@ -137,6 +137,18 @@ class PlantSession:
         self.running = False
         self.t0_epoch: float | None = None
         self.stamps_replaced = 0
+        # every frame given to on_frame, by what became of it (the sum is the frames)
+        self.rx: dict[str, int] = dict.fromkeys(
+            (
+                "undecodable",
+                "plant_message",
+                "command",
+                "command_not_running",
+                "estimate",
+                "ecu_status",
+            ),
+            0,
+        )
         self._plant_ids = own_frame_ids(codec, "Plant")
         # evidence of other nodes: kind -> frames seen; what they showed of themselves
         self.conflicts: dict[str, int] = {}
@@ -220,20 +232,27 @@ class PlantSession:
             d = self.codec.decode(msg)
         except FrameDecodeError:
             self.decode_errors += 1
+            self.rx["undecodable"] += 1
             return
         name = d.spec.name
         if msg.arbitration_id in self._plant_ids:
+            self.rx["plant_message"] += 1
             self._foreign_plant(d)
         elif name == dbc.BRAKE_CMD:
             if self.running:
+                self.rx["command"] += 1
                 if d.crc_ok is not False:
                     self._same_cycle_twice(msg, d)
                 self._command(msg, d)
+            else:
+                self.rx["command_not_running"] += 1
         elif name == dbc.ECU_ESTIMATE:
+            self.rx["estimate"] += 1
             s = d.signals
             self.est = {col: float(s[sig]) for col, sig in _EST_SIGNALS}
             self.est_fresh = True
         elif name == dbc.ECU_STATUS:
+            self.rx["ecu_status"] += 1
             self._ecu_status(d.signals)
 
     # ------------------------------------------------------------------ other nodes
@@ -250,7 +269,8 @@ class PlantSession:
         if not seen:
             return "no ABS_EcuStatus for this run yet"
         if not others:
-            return f"every ABS_EcuStatus for this run says strategy {first} ({seen[first]} frames)"
+            n = sum(seen.values())
+            return f"every ABS_EcuStatus for this run says strategy {first} ({n} frames)"
         return f"the run's ECU announced strategy {first}; the second ECU strategy " + ", ".join(
             others
         )
@@ -401,5 +421,6 @@ class PlantSession:
             "supervision": self.sup.summary(),
             "timeout_factor": self.timeout_factor,
             "timestamps_replaced": self.stamps_replaced,
+            "frames_in": dict(self.rx),
             "bus_conflicts": {**self.conflicts, "ecu_strategies_seen": dict(self.strategies_seen)},
         }
