@@ -58,7 +58,7 @@ from abs_bench.protocol import (
 from abs_bench.supervision import DEFAULT_TIMEOUT_FACTOR, E2EState, Supervisor
 from abs_bench.timing import LatencyStats
 
-from .core import CycleInput, CycleOutput, EcuCore, EcuState
+from .core import CycleInput, CycleOutput, EcuCore
 
 log = logging.getLogger(__name__)
 
@@ -562,7 +562,7 @@ class EcuSession:
         return CycleOutput(
             core.last_torque,
             False,
-            EcuState.DRIVER_BRAKE,
+            BrakeStatus.DRIVER_BRAKE,
             v_guess,
             op.theta0,
             op.sigma0_0_per_m,
