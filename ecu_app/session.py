@@ -172,7 +172,6 @@ class EcuSession:
         self.t_last = 0.0  # manoeuvre time of the last cycle run
         self.truth: tuple[float, float] | None = None
         self._deferred: list[tuple[_Pending, float]] | None = None
-        self.fail_reason = ""  # why the current fail-safe episode started
         self.observer_losses: dict[str, int] = {}  # observer restarts needed, by cause
         self.stamps_replaced = 0  # receive timestamps non-finite or absurd: ``now`` used
         self.times_replaced = 0  # ``now`` arguments non-finite or absurd: the last sane used
