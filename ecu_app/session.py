@@ -150,6 +150,7 @@ class EcuSession:
         self.now = 0.0  # the newest sane ``now``: stands in for a non-finite one
         # every frame ever given to on_frame, by what became of it (the sum is the frames)
         self.rx: dict[str, int] = dict.fromkeys(RX_KINDS, 0)
+        self.unexpected_errors = 0  # caught by the last-resort guard, every run: a bug if > 0
         self._reset_run()
 
     # ------------------------------------------------------------------ run lifecycle
@@ -175,7 +176,6 @@ class EcuSession:
         self.observer_losses: dict[str, int] = {}  # observer restarts needed, by cause
         self.stamps_replaced = 0  # receive timestamps non-finite or absurd: ``now`` used
         self.times_replaced = 0  # ``now`` arguments non-finite or absurd: the last sane used
-        self.unexpected_errors = 0  # errors caught by the last-resort guard (a bug if > 0)
         self.foreign_bench_ctrl = 0  # ABS_BenchCtrl of another run while this one runs
         self.foreign_run_ids: set[int] = set()
         self.t_seen = self.now  # ``now`` of the newest frame of this run
@@ -211,7 +211,7 @@ class EcuSession:
             "observer_restarts": dict(self.observer_losses),
             "omega_rolling_radps": round(self.omega_rolling, 3),
             "timestamps_replaced": self.stamps_replaced + self.times_replaced,
-            "unexpected_errors": self.unexpected_errors,
+            "unexpected_errors_since_start": self.unexpected_errors,
             "frames_in_since_start": dict(self.rx),  # every run of this process so far
             "bus_conflicts": {
                 "foreign_bench_ctrl_frames": self.foreign_bench_ctrl,

@@ -200,6 +200,9 @@ def _fuzz_ecu(
     for i in range(PER_EXAMPLE):
         now += 3.3e-4
         if i % 1500 == 0:  # a new run now and then (ends the last one if it still runs)
+            for cause, n in ecu.observer_losses.items():
+                key = f"observer_restarts:{cause}"
+                sent[key] = sent.get(key, 0) + n
             run_id = (run_id + 1) % 256
             for st_ in (BenchState.FINISHED, BenchState.WAITING_FOR_ECU, BenchState.RUNNING):
                 rid = run_id - 1 if st_ == BenchState.FINISHED else run_id
@@ -230,7 +233,7 @@ def _fuzz_ecu(
         _check_sent([ecu.status_frame()] if i % 300 == 0 else [], sent)
     ecu.end("fuzz ended")
     rep = ecu.report()
-    assert rep["unexpected_errors"] == 0, rep
+    assert rep["unexpected_errors_since_start"] == 0, rep
     assert sum(ecu.rx.values()) == fed, ecu.rx
     return fed, sent, ecu.rx
 

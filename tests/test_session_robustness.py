@@ -106,7 +106,9 @@ def test_standstill_start_is_failsafe_with_a_reason_then_recovers_when_rolling()
     assert set(st[n:]) <= {BrakeStatus.DRIVER_BRAKE, BrakeStatus.ABS_CONTROL}
     assert ev["t_end"] == pytest.approx((35 + n) * ecu.dt)
     rep = ecu.report()
-    assert rep["cycles"] == 35 + ecu.recover_cycles + 5 and rep["unexpected_errors"] == 0
+    assert (
+        rep["cycles"] == 35 + ecu.recover_cycles + 5 and rep["unexpected_errors_since_start"] == 0
+    )
 
 
 def test_a_diverging_observer_gives_error_then_reinitialises(
@@ -189,7 +191,7 @@ def test_nan_and_inf_timestamps_are_replaced_and_counted() -> None:
     ecu.on_idle(math.nan)
     ecu.on_idle(math.inf)
     rep = ecu.report()
-    assert rep["timestamps_replaced"] == n + 2 and rep["unexpected_errors"] == 0
+    assert rep["timestamps_replaced"] == n + 2 and rep["unexpected_errors_since_start"] == 0
     assert rep["cycles"] >= 39
 
 
