@@ -42,6 +42,8 @@ def test_a_plant_against_two_ecus_names_the_second(tmp_path):
         with pytest.raises(BusConflictError) as err:
             node.run()
     finally:
+        for th in threads:  # each ends its run on the plant's Aborted (max_runs=1), then stops
+            th.join(timeout=10)
         for e in ecus:
             e.stop()
         for th in threads:
