@@ -28,6 +28,10 @@ class BusError(AbsBenchError):
     """The CAN bus could not be opened or failed while in use."""
 
 
+class BusConflictError(BusError):
+    """A second plant or a second ECU shares this bus: this run's data cannot be trusted."""
+
+
 class BusTimeoutError(BusError):
     """An expected frame or peer did not arrive in time."""
 

@@ -23,6 +23,7 @@ frames. A message that never arrived stays NODATA through its timeout.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from enum import StrEnum
@@ -401,8 +402,8 @@ class MessageSupervisor:
         repeats...) are not missing.
         """
         t0 = self._t_counter
-        if t0 is None:
-            return  # armed, never received: nothing to count from
+        if t0 is None or not math.isfinite((now - t0) / self.spec.cycle_s):
+            return  # armed, never received, or a NaN/inf clock: nothing to count from
         by_time = max(0, round((now - t0) / self.spec.cycle_s) - 1)
         last = self._last_counter
         if counter is None or last is None:

@@ -27,7 +27,7 @@ import can
 
 from abs_bench import dbc
 from abs_bench.codec import Codec, Decoded
-from abs_bench.errors import BusError, FrameDecodeError
+from abs_bench.errors import BusConflictError, FrameDecodeError
 from abs_bench.port import own_frame_ids
 from abs_bench.protocol import (
     BenchState,
@@ -43,14 +43,6 @@ from abs_bench.supervision import DEFAULT_TIMEOUT_FACTOR, Outcome, Supervisor
 from abs_bench.timing import LatencyStats
 
 from .core import PlantCore
-
-
-class BusConflictError(BusError):
-    """A second plant or a second ECU shares this bus: this run's data cannot be trusted.
-
-    TEMP: belongs in ``abs_bench.errors`` beside BusError; it lives here until it moves.
-    """
-
 
 #: Frames of evidence before a conflict stops the run (a single garbled frame only counts).
 CONFLICT_EVIDENCE = 3
