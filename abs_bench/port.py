@@ -10,6 +10,7 @@ session gives, so both sides inject them at the same layer.
 from __future__ import annotations
 
 import time
+from collections import deque
 from collections.abc import Callable
 from typing import Any
 
@@ -20,6 +21,10 @@ from .codec import Codec
 from .faults import FaultInjector
 from .timing import BusLoadMeter
 from .trace import TraceRecorder
+
+#: An echo is queued within microseconds, but a stalled process (a loaded host) reads it late:
+#: only a frame sent longer ago than this is taken as never echoed.
+ECHO_WINDOW_S = 10.0
 
 
 def own_frame_ids(codec: Codec, side: str) -> frozenset[int]:
@@ -60,12 +65,25 @@ class Port:
         self._echo_polls = 0  # how many those were
         self.error_frames = 0
         self.received = 0
+        # only udp_multicast loops a node's frames back to it; elsewhere a frame of our own
+        # messages is another node's (a second plant or ECU), and the session must see it
+        self._loops_back = resolved.interface == "udp_multicast" or bool(
+            resolved.kwargs.get("receive_own_messages")
+        )
+        self._unechoed: dict[tuple[int, bytes], deque[float]] = {}
+        self.foreign_own_ids = 0
+        self._pruned_at = 0.0
 
     # ------------------------------------------------------------------ send
     def put(self, msg: can.Message) -> None:
         """Send one frame now, as it is (no faults): stamped, recorded, metered."""
         msg.timestamp = self.wall()
         send_frame(self.bus, self.resolved, msg)
+        if self._loops_back:
+            key = (msg.arbitration_id, bytes(msg.data))
+            self._unechoed.setdefault(key, deque()).append(time.perf_counter())
+            if len(self._unechoed) > 4096:  # echoes that never came: forget the stale ones
+                self._prune()
         if self.trace is not None:
             self.trace.log(msg, is_rx=False)
         if self.metering and self.meter is not None:
@@ -118,7 +136,7 @@ class Port:
                 if self.trace is not None:
                     self.trace.log(msg)
                 return msg
-            if msg.arbitration_id in own:
+            if msg.arbitration_id in own and self._is_echo(msg):
                 now = clock()
                 self.own_echoes += 1
                 if timeout == 0.0:  # a blocking call may have waited for it: not a cost
@@ -126,12 +144,39 @@ class Port:
                     self._echo_polls += 1
                 timeout = max(0.0, deadline - now)
                 continue
+            if msg.arbitration_id in own:
+                self.foreign_own_ids += 1  # another node sends our messages: the session decides
             self.received += 1
             if self.trace is not None:
                 self.trace.log(msg)
             if self.metering and self.meter is not None:
                 self.meter.add(msg, timestamp=self.meter_time(msg))
             return msg
+
+    def _is_echo(self, msg: can.Message) -> bool:
+        """A frame we sent (same ID and payload, within ``ECHO_WINDOW_S``) coming back."""
+        if not self._loops_back:
+            return False
+        key = (msg.arbitration_id, bytes(msg.data))
+        q = self._unechoed.get(key)
+        now = time.perf_counter()
+        while q and now - q[0] > ECHO_WINDOW_S:
+            q.popleft()
+        if not q:
+            self._unechoed.pop(key, None)
+            return False
+        q.popleft()
+        if not q:
+            del self._unechoed[key]
+        return True
+
+    def _prune(self) -> None:
+        now = time.perf_counter()
+        if now - self._pruned_at < 1.0:
+            return
+        self._pruned_at = now
+        for key in [k for k, q in self._unechoed.items() if q[-1] < now - ECHO_WINDOW_S]:
+            del self._unechoed[key]
 
     def echo_report(self, wall_s: float | None = None) -> dict[str, Any]:
         """Own echoes received and dropped: count, and cost per echo timed on the receives

@@ -332,6 +332,7 @@ class PlantNode:
                 },
                 "faults": {"plant": self.faults.summary() if self.faults else None},
                 "frames_received": port.received,
+                "foreign_own_id_frames": port.foreign_own_ids,
                 "error_frames": port.error_frames,
                 "decode_errors": s.decode_errors,
                 "started_at_unix": round(t_start_wall, 3),

@@ -48,8 +48,13 @@ from .core import PlantCore
 CONFLICT_EVIDENCE = 3
 #: Sensor cycles answered twice within this many cycles make a second ECU.
 DUPLICATE_WINDOW = 64
-#: Two commands echoing one counter this close (in plant cycles) answer the same cycle.
-SAME_CYCLE = 8
+#: Two commands echoing one counter this close (in plant cycles) answer the same cycle...
+SAME_CYCLE = 2
+#: ...when they are also this close in the order commands arrive. One lagging ECU answers
+#: cycles c and c+16 with the same echo counter too, possibly within a few plant cycles when
+#: it catches up a backlog, but with 15 commands between them; a second ECU's answer to the
+#: same cycle arrives right next to the first one's.
+SAME_CYCLE_COMMANDS = 2
 #: Receive timestamps this far from the manoeuvre clock are not the frame's own.
 MAX_STAMP_SKEW_S = 60.0
 
@@ -145,7 +150,9 @@ class PlantSession:
         # evidence of other nodes: kind -> frames seen; what they showed of themselves
         self.conflicts: dict[str, int] = {}
         self.strategies_seen: dict[str, int] = {}  # strategy -> EcuStatus frames for this run
-        self._by_echo: dict[int, tuple[int, bytes]] = {}  # echo -> (cycle, payload)
+        # echo -> (cycle, payload, position in the command sequence)
+        self._by_echo: dict[int, tuple[int, bytes, int]] = {}
+        self._cmd_seq = 0
         self._dup_cycles: list[int] = []
 
     # ------------------------------------------------------------------ time
@@ -314,8 +321,13 @@ class PlantSession:
         echo = int(s["BrakeCmd_EchoCounter"])
         data = bytes(msg.data)
         prev = self._by_echo.get(echo)
-        self._by_echo[echo] = (k, data)
-        if prev is None or k - prev[0] >= SAME_CYCLE:
+        self._cmd_seq += 1
+        self._by_echo[echo] = (k, data, self._cmd_seq)
+        if (
+            prev is None
+            or k - prev[0] >= SAME_CYCLE
+            or self._cmd_seq - prev[2] > SAME_CYCLE_COMMANDS
+        ):
             return
         self._dup_cycles = [c for c in self._dup_cycles if k - c < DUPLICATE_WINDOW] + [k]
         self.conflicts["cycles_answered_twice"] = self.conflicts.get("cycles_answered_twice", 0) + 1

@@ -375,7 +375,9 @@ def test_a_write_error_is_raised_not_lost(threaded: bool) -> None:
 # ---------------------------------------------------------------------------- own echoes
 def test_port_drops_and_times_own_echoes() -> None:
     channel = "abs-bench-echo-test"
-    resolved = resolve(BusConfig("virtual", channel, ignore_config=True))
+    resolved = resolve(
+        BusConfig("virtual", channel, ignore_config=True, options={"receive_own_messages": True})
+    )
     me = can.Bus(interface="virtual", channel=channel, receive_own_messages=True)
     other = can.Bus(interface="virtual", channel=channel)
     codec = Codec()
@@ -392,6 +394,11 @@ def test_port_drops_and_times_own_echoes() -> None:
         assert rep["own_echoes"] == 5 and rep["timed"] == 5 and port.received == 1
         assert rep["mean_us"] is not None and rep["estimated_total_s"] is not None
         json.dumps(rep)
+        # a frame of our own message that we did not send is another plant's: passed on
+        other.send(can.Message(arbitration_id=ws, is_extended_id=False, data=bytes([1, 2, 3, 4])))
+        foreign = port.recv(0.5)
+        assert foreign is not None and foreign.arbitration_id == ws
+        assert port.foreign_own_ids == 1 and port.own_echoes == 5
     finally:
         me.shutdown()
         other.shutdown()
