@@ -8,26 +8,77 @@ and its clock.
 from __future__ import annotations
 
 from bisect import bisect_right
+from functools import lru_cache
 from typing import NamedTuple
 
-from abs_bench.model import driver_demand, slip
+from abs_bench.model import driver_demand, slip, steady_state_mu
 from abs_bench.params import ActuatorParams, ControllerParams, VehicleParams
 
 
-def reference_slip(theta_hat: float, cp: ControllerParams) -> float:
+#: Where the computed map is taken (SPEC 4): the steady-state mu(lambda) curve at 15 m/s, with
+#: Table I's tyre stiffness (the ECU's nominal model; its sigma0 estimate starts elsewhere on
+#: purpose), over the observer's theta box.
+SLIP_MAP_SPEED_MPS = 15.0
+SLIP_MAP_SIGMA0_PER_M = 110.0
+SLIP_MAP_THETA_RANGE = (0.5, 5.0)
+SLIP_MAP_THETA_STEP = 0.005
+
+
+class SlipMap(NamedTuple):
+    """lambda_d(theta) on a fine theta grid, computed once from the model (:func:`slip_map`)."""
+
+    theta: tuple[float, ...]
+    lam: tuple[float, ...]
+
+
+@lru_cache(maxsize=8)
+def slip_map(
+    vp: VehicleParams,
+    v_x: float = SLIP_MAP_SPEED_MPS,
+    sigma0: float = SLIP_MAP_SIGMA0_PER_M,
+    theta_range: tuple[float, float] = SLIP_MAP_THETA_RANGE,
+    theta_step: float = SLIP_MAP_THETA_STEP,
+) -> SlipMap:
+    """The slip at the peak of the steady-state mu(lambda) curve, per theta, from the model.
+
+    SPEC 4's five points are this curve rounded to 3 decimals; interpolating linearly between
+    them overshoots the true peak by up to 0.008 (theta 0.9). Here each grid theta gets its own
+    peak: the best of a 1e-3 lambda grid, refined by the parabola through it and its two
+    neighbours (the curve is smooth there, so the refinement is good to ~1e-6). Cached: every
+    ECU with the same vehicle parameters shares one map, built in well under a second.
+    """
+    import numpy as np  # start-up only: the hot path below is plain floats
+
+    lo, hi = theta_range
+    n = round((hi - lo) / theta_step) + 1
+    thetas = np.linspace(lo, hi, n)
+    h = 1e-3
+    lam = np.arange(1, 901) * h  # 0.001 .. 0.9
+    mu = steady_state_mu(lam[None, :], v_x, thetas[:, None], sigma0, vp)
+    i = np.clip(np.argmax(mu, axis=1), 1, lam.size - 2)
+    rows = np.arange(n)
+    m0, m1, m2 = mu[rows, i - 1], mu[rows, i], mu[rows, i + 1]
+    den = m0 - 2.0 * m1 + m2
+    shift = np.where(den < 0.0, 0.5 * (m0 - m2) / np.where(den < 0.0, den, -1.0), 0.0)
+    peak = lam[i] + np.clip(shift, -0.5, 0.5) * h
+    return SlipMap(tuple(thetas.tolist()), tuple(peak.tolist()))
+
+
+def reference_slip(theta_hat: float, m: SlipMap) -> float:
     """lambda_d = f(theta_hat): the slip at the peak of the steady-state mu curve at 15 m/s.
 
-    Piecewise linear in the map, held constant beyond its ends (as ``np.interp``).
+    Linear between the points of the fine map, held constant beyond its ends (as
+    ``np.interp``); a bisect on precomputed tuples, because this runs every 1 ms.
     """
-    xs, ys = cp.slip_map_theta, cp.slip_map_lambda
+    xs, ys = m.theta, m.lam
     if theta_hat <= xs[0]:
-        return float(ys[0])
+        return ys[0]
     if theta_hat >= xs[-1]:
-        return float(ys[-1])
+        return ys[-1]
     i = bisect_right(xs, theta_hat)  # xs[i-1] <= theta_hat < xs[i]; NaN falls through to NaN
     i = min(max(i, 1), len(xs) - 1)
     x0, y0 = xs[i - 1], ys[i - 1]
-    return float((ys[i] - y0) / (xs[i] - x0) * (theta_hat - x0) + y0)
+    return (ys[i] - y0) / (xs[i] - x0) * (theta_hat - x0) + y0
 
 
 class ControlOutput(NamedTuple):

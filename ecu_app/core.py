@@ -9,15 +9,16 @@ class directly from a trace.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from typing import NamedTuple
 
 from abs_bench.errors import ConfigError, DataError, ObserverDivergedError
-from abs_bench.model import slip
+from abs_bench.model import driver_demand, slip
 from abs_bench.params import ControllerParams, ObserverParams
 from abs_bench.protocol import STRATEGIES, BrakeStatus
 
 from . import ukf as ukf_mod
-from .controller import SlipController, reference_slip
+from .controller import SlipController, reference_slip, slip_map
 from .ukf import ConstrainedUKF
 
 
@@ -50,6 +51,11 @@ class CycleOutput(NamedTuple):
     z_hat: float
 
 
+TorqueSource = Callable[[int], float | None]
+"""``source(k)``: the torque command the plant held when it closed cycle ``k - 1`` (the one that
+answered it, or an older one), or None while it had none yet. See :meth:`EcuCore.follow_torque`."""
+
+
 class EcuCore:
     """One manoeuvre's worth of ECU state; ``start()`` makes it fresh for the next."""
 
@@ -69,7 +75,25 @@ class EcuCore:
         self.ukf = ConstrainedUKF(self.op, quantisation_var=quantisation_var)
         self.ctrl = SlipController(self.cp, self.op.actuator, self.op.vehicle)
         self.torque_lsb = torque_lsb
+        # lambda_d(theta) from the model, once (SPEC 4); cached across ECUs with these params
+        self.slip_map = slip_map(self.op.vehicle)
+        self.torque_source: TorqueSource | None = None
         self.start()
+
+    def follow_torque(self, source: TorqueSource | None) -> None:
+        """Replay of a foreign trace: take the applied torque from ``source``, not own commands.
+
+        Each cycle ``k``, the observer's input and the controller's actuator state become what
+        the plant applied over cycle ``k - 1`` given the command ``source(k)`` it held: as
+        ``plant_emulator.session.close_cycle`` does, the request is that command capped by the
+        driver's demand (the driver's demand alone while there was no command yet), and the
+        actuator moves toward it within its rate and magnitude limits. Approximations: the
+        driver is the bench's ramp on the ECU's cycle clock; the torque is taken as constant over
+        the cycle (the plant ramps within it, as the ECU's own-command model also ignores); a
+        command timeout (the plant's driver fallback) is not modelled. The ECU's own commands
+        are still computed and sent. ``None`` goes back to the ECU's own commands.
+        """
+        self.torque_source = source
 
     @staticmethod
     def warm_up() -> float:
@@ -84,6 +108,7 @@ class EcuCore:
         self.v_ref = 0.0
         self.omega_filt = 0.0
         self.last_omega = 0.0
+        self.applied = 0.0  # follow_torque: the plant's applied torque as this ECU models it
 
     @property
     def t_s(self) -> float:
@@ -103,6 +128,15 @@ class EcuCore:
                 raise DataError("the first ECU cycle needs both sensor values")
             # rolling freely at the start, so r*omega is the best speed guess there is
             self.ukf.reset(omega_meas, a_meas, vp.r_m * omega_meas)
+            # and then the measurement update with this cycle's y (eqs. 43-51), no time update.
+            # Eqs. 33-34 give x0, P0 as the prior E[x0] before any measurement; the loop then
+            # runs predict + update for every measurement y_k. SPEC 3's x0 is deliberately off
+            # the first measurement (1.1 x omega, a) with a P0 that does not come from R, so
+            # y_0 is not in it yet: skipping its update would throw away the first measurement.
+            # No time update first: the prior is stated at the instant of y_0 and no torque has
+            # acted since. Without it, v_x (weakly observable) kept the unconditioned prior's
+            # offset for the whole stop (+0.02 to -0.055 m/s, issue 12).
+            self.ukf.update((omega_meas, a_meas))
             self.started = True
             self.last_omega = omega_meas
             self.v_ref = vp.r_m * omega_meas
@@ -112,18 +146,19 @@ class EcuCore:
         else:
             if y is not None:
                 self.last_omega = y[0]
+            u = self.last_torque if self.torque_source is None else self._followed_torque()
             # step returns the filter's own array; tolist() reads it into floats at once
-            x = self.ukf.step(self.last_torque, y).tolist()
+            x = self.ukf.step(u, y).tolist()
             coasting = y is None
         omega_hat, v_hat, a_hat, z_hat, theta_hat, sigma0_hat = x
 
-        lambda_d = reference_slip(theta_hat, self.cp)
+        lambda_d = reference_slip(theta_hat, self.slip_map)
         v_ctrl, omega_ctrl = v_hat, omega_hat
         if self.strategy == "oracle":
             if inp.true_v_x is None or inp.true_theta is None:
                 raise DataError("the oracle strategy needs the ABS_PlantTruth frame every cycle")
             v_ctrl = inp.true_v_x
-            lambda_d = reference_slip(inp.true_theta, self.cp)
+            lambda_d = reference_slip(inp.true_theta, self.slip_map)
         elif self.strategy == "vref":
             # classic production reference speed: r*omega filtered, decay bounded by a_lim
             a = dt / (self.cp.vref_filter_tau_s + dt)
@@ -165,3 +200,17 @@ class EcuCore:
             a_hat,
             z_hat,
         )
+
+    def _followed_torque(self) -> float:
+        """The torque the plant applied over the last cycle, from the followed command."""
+        assert self.torque_source is not None
+        ap = self.op.actuator
+        dt = self.op.dt_s
+        driver = driver_demand(self.k * dt, ap)  # close_cycle's driver_demand_next of k - 1
+        cmd = self.torque_source(self.k)
+        request = driver if cmd is None or not math.isfinite(cmd) else min(driver, cmd)
+        target = min(max(request, 0.0), ap.M_b_max_Nm)
+        prev = self.applied
+        self.applied = min(max(target, prev - ap.dM_dec_Nmps * dt), prev + ap.dM_inc_Nmps * dt)
+        self.ctrl.torque = self.applied  # the controller's rate window starts from it
+        return self.applied
