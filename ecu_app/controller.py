@@ -14,7 +14,6 @@ from typing import NamedTuple
 from abs_bench.model import driver_demand, slip, steady_state_mu
 from abs_bench.params import ActuatorParams, ControllerParams, VehicleParams
 
-
 #: Where the computed map is taken (SPEC 4): the steady-state mu(lambda) curve at 15 m/s, with
 #: Table I's tyre stiffness (the ECU's nominal model; its sigma0 estimate starts elsewhere on
 #: purpose), over the observer's theta box.
@@ -54,7 +53,8 @@ def slip_map(
     thetas = np.linspace(lo, hi, n)
     h = 1e-3
     lam = np.arange(1, 901) * h  # 0.001 .. 0.9
-    mu = steady_state_mu(lam[None, :], v_x, thetas[:, None], sigma0, vp)
+    full = np.ones((n, lam.size))  # one array type for steady_state_mu's F
+    mu = steady_state_mu(lam * full, v_x * full, thetas[:, None] * full, sigma0 * full, vp)
     i = np.clip(np.argmax(mu, axis=1), 1, lam.size - 2)
     rows = np.arange(n)
     m0, m1, m2 = mu[rows, i - 1], mu[rows, i], mu[rows, i + 1]

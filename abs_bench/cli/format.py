@@ -130,59 +130,97 @@ def format_report(r: dict[str, Any]) -> str:
 def _format_regression(r: dict[str, Any]) -> list[str]:
     runs = (
         ", ".join(
-            f"{x['run_id']} ({'lockstep' if x['lockstep'] else 'real time'}, {x['cycles']} cycles)"
+            f"{x['run_id']} ("
+            + (
+                "no handshake"
+                if x["lockstep"] is None
+                else ("lockstep" if x["lockstep"] else "real time")
+            )
+            + f", {x['cycles']} cycles)"
             for x in r["runs"]
         )
         or "none"
     )
-    return [
+    follow = ", following the recorded torque" if r.get("follow_recorded_torque") else ""
+    lines = [
         f"  ECU: strategy {r['strategy']} ({r['strategy_source']}), timeout factor "
-        f"{r['timeout_factor']:g}, in process, no bus",
+        f"{r['timeout_factor']:g}, in process, no bus{follow}",
         f"  fed {r['plant_frames_fed']} plant-side frames; runs: {runs}",
+        f"  runs: {r['run_boundaries']}",
     ]
+    s = r.get("sensor_side") or {}
+    if s:
+        lines.append("  sensor side as the replayed ECU saw it: " + _sensor_line(s))
+    if r.get("frames_per_s"):
+        lines.append(f"  replayed in {r['replay_wall_s']:.1f} s ({r['frames_per_s']} frames/s)")
+    return lines
+
+
+def _sensor_line(s: dict[str, Any]) -> str:
+    """E2E and timeout failures of the sensor messages, per message, as the ECU counted them."""
+    parts = []
+    for name, e in (s.get("ecu_supervision") or {}).items():
+        failed = ", ".join(f"{k} {v}" for k, v in e["failed"].items()) or "none failed"
+        parts.append(
+            f"{name} {e['frames']} frames ({failed}; lost {e['lost_frames']}, "
+            f"timeouts {e['timeouts']})"
+        )
+    parts.append(
+        f"ECU cycles {s.get('ecu_cycles', 0)}, fail-safe events {s.get('ecu_failsafe_events', 0)}"
+    )
+    return "; ".join(parts)
 
 
 def _format_comparison(c: dict[str, Any], label: str) -> list[str]:
-    rec, new = c["recorded_frames"], c["replayed_frames"]
-    lines = [
-        "  ECU frames  "
-        + "; ".join(
-            f"{n}: recorded {rec[n]}, {label} {new[n]}, compared {c['compared'].get(n, 0)}"
-            for n in COMPARED
-        ),
-        f"  identical frames {c['identical_frames']} of {c['compared_total']}; "
-        f"missing in the {label} {c['missing_in_replay']}, "
-        f"extra in the {label} {c['extra_in_replay']}; recorded CRC errors "
-        f"{c['recorded_crc_errors']}",
-    ]
+    lines = []
+    for n in COMPARED:
+        m = c["per_message"][n]
+        lines.append(
+            f"  {n}: recorded {m['recorded']}, {label} {m['replayed']}, compared "
+            f"{m['compared']} (missing in the {label} {m['missing_in_replay']}, extra "
+            f"{m['extra_in_replay']})"
+        )
+    lines.append(
+        f"  identical frames {c['identical_frames']} of {c['compared_total']} compared; "
+        f"recorded ECU frames with a wrong CRC {c['recorded_crc_errors']}"
+    )
     verdict = c["verdict"].upper() + (" (bit-exact)" if c["verdict"] == "identical" else "")
+    if c.get("not_comparable_reason"):
+        verdict += f": {c['not_comparable_reason']}"
     lines.append(f"  result: {verdict}")
     fd = c.get("first_divergence")
-    if fd:
-        lines.append(_format_divergence(fd, label))
-    if c["max_abs_diff"]:
+    if fd and c["verdict"] != "not comparable":
+        lines.append(_format_divergence(fd, label, "first divergence"))
+        fa = c.get("first_divergence_after_transient")
+        what = f"first after the {c['transient_s']:g} s start-up transient"
+        if fa and fa != fd:
+            lines.append(_format_divergence(fa, label, what))
+        elif not fa:
+            lines.append(f"  {what}: none")
+    if c["max_abs_diff"] and c["verdict"] != "not comparable":
         lines.append(
-            "  largest difference per signal:       max |diff|   at t [s]  tolerance  exceeded"
+            "  difference per signal:               max |diff|   at t [s]   rms diff  "
+            "tolerance  exceeded"
         )
         for sig, w in c["max_abs_diff"].items():
             lines.append(
-                f"    {sig:32s} {w['max_abs_diff']:10.6g} {w['t_s']:10.3f} "
-                f"{w['tolerance']:10.6g} {w['exceeded']:9d}"
+                f"    {sig:32s} {w['max_abs_diff']:10.6g} {w.get('t_s', 0.0):10.3f} "
+                f"{w['rms_diff']:10.4g} {w['tolerance']:10.6g} {w['exceeded']:9d}"
             )
     for sig, why in c["excluded_signals"].items():
         lines.append(f"  not compared: {sig}: {why}")
     return lines
 
 
-def _format_divergence(fd: dict[str, Any], label: str) -> str:
+def _format_divergence(fd: dict[str, Any], label: str, what: str) -> str:
     if fd["kind"] == "value":
         return (
-            f"  first divergence: t = {fd['t_s']:.3f} s (run {fd['run']}, cycle "
+            f"  {what}: t = {fd['t_s']:.3f} s (run {fd['run']}, cycle "
             f"{fd['cycle']}) {fd['message']}.{fd['signal']}: recorded {fd['recorded']:g}, "
             f"{label} {fd['replayed']:g} (tolerance {fd['tolerance']:g}; {fd['where']})"
         )
     return (
-        f"  first divergence: t = {fd['t_s']:.3f} s (run {fd['run']}, cycle "
+        f"  {what}: t = {fd['t_s']:.3f} s (run {fd['run']}, cycle "
         f"{fd['cycle']}) {fd['message']} {fd['kind']} ({fd['where']})"
     )
 
@@ -206,6 +244,4 @@ def _format_onto_bus(r: dict[str, Any]) -> list[str]:
         f"({', '.join(f'{k} {v}' for k, v in r['answers_by_message'].items()) or 'none'});"
         f" own/plant-side frames heard and not recorded {r['plant_side_frames_heard']}",
     ]
-    if not r.get("comparison"):
-        lines.append("  no ECU answered with ABS_BrakeCmd/ABS_EcuEstimate: nothing compared")
     return lines

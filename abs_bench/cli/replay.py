@@ -8,7 +8,10 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import math
 import sys
+import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -18,16 +21,18 @@ from ..codec import Codec
 from ..errors import ConfigError
 from ..protocol import STRATEGIES
 from ..replay import (
-    EXIT_DIVERGED,
+    EXIT_CODES,
     BusTarget,
     OntoBusResult,
+    ReplayOutput,
+    ReplayResult,
     SessionFactory,
     Tolerance,
+    check_out,
     parse_map,
     play_onto_bus,
     replay,
     trace_interfaces,
-    write_outputs,
 )
 from ..trace import TraceReader
 from ._common import add_bus_args, bus_config
@@ -36,13 +41,30 @@ from .format import format_report
 
 
 def ecu_session_factory(timeout_factor: float = 3.0) -> SessionFactory:
-    """A fresh ECU as ``abs-bench ecu`` builds it (same strategy, timeout factor, no faults)."""
+    """A fresh ECU as ``abs-bench ecu`` builds it (same strategy, timeout factor, no faults).
+
+    With ``torque_source`` its core follows the recorded torque (``EcuCore.follow_torque``).
+    """
     from ecu_app.session import EcuSession
 
-    def make(codec: Codec, strategy: str) -> EcuSession:
-        return EcuSession(codec, strategy, timeout_factor)
+    def make(
+        codec: Codec, strategy: str, torque_source: Callable[[int], float | None] | None = None
+    ) -> EcuSession:
+        s = EcuSession(codec, strategy, timeout_factor)
+        s.core.follow_torque(torque_source)
+        return s
 
     return make
+
+
+def _verdict_epilog() -> str:
+    c = EXIT_CODES
+    return (
+        f"exit status: {c['identical']} IDENTICAL (bit-exact) or WITHIN TOLERANCE, "
+        f"{c['different']} DIFFERENT (the report says where), {c['not comparable']} NOT "
+        "COMPARABLE (nothing to compare; the report says why), 1 an error (error: ...), 2 bad "
+        "usage. Bus options are used only with --onto-bus."
+    )
 
 
 def add_subparser(subparsers: Any) -> None:
@@ -55,9 +77,7 @@ def add_subparser(subparsers: Any) -> None:
         "own timestamps, and compare its ABS_BrakeCmd and ABS_EcuEstimate frames with the "
         "recorded ones. With --onto-bus: send those frames onto a bus with their recorded "
         "timing and record what answers.",
-        epilog=f"exit status: 0 the ECU's frames match within the tolerance (or there was "
-        f"nothing to compare), {EXIT_DIVERGED} they differ beyond it (the report says where), "
-        "1 an error (error: ...), 2 bad usage. Bus options are used only with --onto-bus.",
+        epilog=_verdict_epilog(),
     )
     p.add_argument("trace", metavar="TRACE", help="trace file, e.g. runs/<run>/trace.log")
     p.add_argument(
@@ -76,6 +96,31 @@ def add_subparser(subparsers: Any) -> None:
         "--strategy",
         choices=STRATEGIES,
         help="ECU strategy (default: the one the trace's ABS_EcuStatus announces)",
+    )
+    p.add_argument(
+        "--overwrite", action="store_true", help="replace an existing, non-empty --out folder"
+    )
+    p.add_argument(
+        "--follow-recorded-torque",
+        action="store_true",
+        help="for traces this ECU did not record (a rig, another implementation): the ECU's "
+        "observer input and controller actuator state take the torque the trace's ABS_BrakeCmd "
+        "frames say was applied, cycle by cycle; its own commands are still computed and "
+        "compared",
+    )
+    p.add_argument(
+        "--transient-s",
+        type=float,
+        default=0.3,
+        metavar="S",
+        help="start-up transient: the report also gives the first divergence after S seconds "
+        "of a run (default 0.3)",
+    )
+    p.add_argument(
+        "--plots",
+        action="store_true",
+        help="draw OUT/replay.png: recorded vs replayed torque and estimates, first divergence "
+        "marked",
     )
     p.add_argument(
         "--timeout-factor",
@@ -126,34 +171,93 @@ def _default_out(trace: Path) -> Path:
     return _run_default_out(f"replay-{stem}")
 
 
+class _Progress:
+    """Frames read so far: a tqdm bar on a terminal, a plain line every 10 s otherwise."""
+
+    def __init__(self) -> None:
+        self.bar: Any = None
+        self.last = 0
+        self.t0 = time.monotonic()
+        self.t_line = self.t0
+        if sys.stderr.isatty():
+            from tqdm import tqdm
+
+            self.bar = tqdm(unit=" frames", unit_scale=True, desc="replay", leave=False)
+
+    def __call__(self, n: int) -> None:
+        if self.bar is not None:
+            self.bar.update(n - self.last)
+        else:
+            now = time.monotonic()
+            if now - self.t_line >= 10.0:
+                rate = n / max(now - self.t0, 1e-9)
+                print(f"replay: {n} frames read ({rate:.0f} frames/s)", file=sys.stderr, flush=True)
+                self.t_line = now
+        self.last = n
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+def _check_args(a: argparse.Namespace) -> None:
+    if not (math.isfinite(a.transient_s) and a.transient_s >= 0):
+        raise ConfigError(f"--transient-s {a.transient_s}: must be a finite number >= 0")
+    if not (math.isfinite(a.timeout_factor) and a.timeout_factor > 0):
+        raise ConfigError(f"--timeout-factor {a.timeout_factor}: must be a finite number > 0")
+    if a.onto_bus and a.follow_recorded_torque:
+        raise ConfigError("--follow-recorded-torque drives an ECU in process; not with --onto-bus")
+    if a.map and not a.onto_bus:
+        raise ConfigError("--map needs --onto-bus")
+
+
 def cmd_replay(a: argparse.Namespace) -> int:
     """The ``replay`` subcommand; prints the report and returns the exit status."""
     codec = Codec()
     trace = Path(a.trace)
+    _check_args(a)
     tol = Tolerance.parse(a.tolerance, codec)
     out = Path(a.out) if a.out else _default_out(trace)
+    check_out(out, a.overwrite)
+    TraceReader(trace, codec)  # a missing file or an unknown format fails before any folder
     dt = codec.spec(dbc.WHEEL_SPEED).cycle_s
-    if not a.onto_bus:
-        if a.map:
-            raise ConfigError("--map needs --onto-bus")
-        res = replay(
-            trace,
-            session_factory=ecu_session_factory(a.timeout_factor),
-            strategy=a.strategy,
-            tolerance=tol,
-            timeout_factor=a.timeout_factor,
-            codec=codec,
-        )
-        write_outputs(out, res.report, res.recorded, res.replayed, codec, dt, format_report)
-        print(format_report(res.report))
-        return EXIT_DIVERGED if res.diverged else 0
-    onto = _cmd_onto_bus(a, trace, out, tol, codec)
-    write_outputs(
-        out, onto.report, onto.recorded, onto.answers, codec, dt, format_report, label="answered"
-    )
-    print(format_report(onto.report))
-    comp = onto.report.get("comparison")
-    return EXIT_DIVERGED if comp and comp["verdict"] == "diverged" else 0
+    label = "answered" if a.onto_bus else "replayed"
+    if a.onto_bus:
+        _check_map(trace, parse_map(a.map))
+    output = ReplayOutput(out, codec, dt, label)
+    progress = _Progress() if not a.onto_bus else None
+    try:
+        if not a.onto_bus:
+            res: ReplayResult | OntoBusResult = replay(
+                trace,
+                session_factory=ecu_session_factory(a.timeout_factor),
+                strategy=a.strategy,
+                tolerance=tol,
+                timeout_factor=a.timeout_factor,
+                codec=codec,
+                follow_recorded_torque=a.follow_recorded_torque,
+                transient_s=a.transient_s,
+                rows=output.row,
+                progress=progress,
+            )
+        else:
+            res = _cmd_onto_bus(a, trace, output, tol, codec)
+        if progress is not None:
+            progress.close()
+        output.close()
+        extra = []
+        if a.plots:
+            from ..replay.plots import draw
+
+            extra.append(draw(output.partial, res.report, label))
+        output.commit(res.report, format_report, extra)
+    except BaseException:
+        if progress is not None:
+            progress.close()
+        output.abort()
+        raise
+    print(format_report(res.report))
+    return res.exit_code
 
 
 def _check_map(trace: Path, mapping: dict[str, str]) -> None:
@@ -172,11 +276,10 @@ def _check_map(trace: Path, mapping: dict[str, str]) -> None:
 
 
 def _cmd_onto_bus(
-    a: argparse.Namespace, trace: Path, out: Path, tol: Tolerance, codec: Codec
+    a: argparse.Namespace, trace: Path, output: ReplayOutput, tol: Tolerance, codec: Codec
 ) -> OntoBusResult:
     cfg = bus_config(a)
     mapping = parse_map(a.map)
-    _check_map(trace, mapping)
     opened: dict[str, BusTarget] = {}
     targets: dict[str | None, BusTarget] = {}
     try:
@@ -195,9 +298,18 @@ def _cmd_onto_bus(
                     open_bus(resolved), label, f"{resolved.interface} {resolved.channel}"
                 )
             targets[trace_if] = opened[key]
-        return play_onto_bus(
-            trace, targets, out, linger_s=a.linger, skip_s=a.skip, tolerance=tol, codec=codec
+        res = play_onto_bus(
+            trace,
+            targets,
+            output.partial,
+            linger_s=a.linger,
+            skip_s=a.skip,
+            tolerance=tol,
+            codec=codec,
+            rows=output.row,
         )
+        res.report["answers_log"] = str(output.out / "answers.log")
+        return res
     finally:
         for t in opened.values():
             t.bus.shutdown()

@@ -1,10 +1,11 @@
 """Replaying a recorded trace: against a fresh ECU session in process, or onto a bus.
 
 - :mod:`.keying`: which run and sensor cycle each frame belongs to; ECU frames keyed by it
-- :mod:`.compare`: two keyed streams compared within a :class:`Tolerance`
+- :mod:`.compare`: two keyed streams compared as they come, within a :class:`Tolerance`
 - :mod:`.regression`: :func:`replay`, the trace's plant side into a :class:`Session`
 - :mod:`.stimulate`: :func:`play_onto_bus`, the trace's plant side onto a bus, answers recorded
-- :mod:`.output`: report.json, report.txt and the CSVs
+- :mod:`.output`: report.json, report.txt and the CSVs, written as the replay goes
+- :mod:`.plots`: recorded against replayed torque and estimates (``--plots``)
 
 Reading a trace is :class:`abs_bench.trace.TraceReader`. ``abs-bench replay``
 (``abs_bench.cli.replay``) builds the ECU session and prints the report.
@@ -12,35 +13,61 @@ Reading a trace is :class:`abs_bench.trace.TraceReader`. ``abs-bench replay``
 
 from __future__ import annotations
 
-from .compare import CRC_NOTE, Tolerance, compare
+from .compare import (
+    CRC_NOTE,
+    DIFFERENT,
+    EXIT_CODES,
+    IDENTICAL,
+    NOT_COMPARABLE,
+    WITHIN_TOLERANCE,
+    StreamingCompare,
+    Tolerance,
+)
 from .keying import COMPARED, CycleTracker, EcuFrame, FrameStream, RunInfo
-from .output import write_outputs
-from .regression import ReplayResult, Session, SessionFactory, detect_strategy, replay
+from .output import ReplayOutput, check_out
+from .regression import (
+    RecordedTorque,
+    ReplayResult,
+    Session,
+    SessionFactory,
+    detect_strategy,
+    replay,
+)
 from .stimulate import BusTarget, OntoBusResult, parse_map, play_onto_bus, trace_interfaces
 
 #: Exit code of ``replay`` when the ECU's frames differ from the recording beyond the tolerance
 #: (1 stays ``error: ...``, 2 is argparse's usage error).
-EXIT_DIVERGED = 3
+EXIT_DIVERGED = EXIT_CODES[DIFFERENT]
+#: Exit code when there was nothing to compare (the report says why).
+EXIT_NOT_COMPARABLE = EXIT_CODES[NOT_COMPARABLE]
 
 __all__ = [
     "COMPARED",
     "CRC_NOTE",
+    "DIFFERENT",
+    "EXIT_CODES",
     "EXIT_DIVERGED",
+    "EXIT_NOT_COMPARABLE",
+    "IDENTICAL",
+    "NOT_COMPARABLE",
+    "WITHIN_TOLERANCE",
     "BusTarget",
     "CycleTracker",
     "EcuFrame",
     "FrameStream",
     "OntoBusResult",
+    "RecordedTorque",
+    "ReplayOutput",
     "ReplayResult",
     "RunInfo",
     "Session",
     "SessionFactory",
+    "StreamingCompare",
     "Tolerance",
-    "compare",
+    "check_out",
     "detect_strategy",
     "parse_map",
     "play_onto_bus",
     "replay",
     "trace_interfaces",
-    "write_outputs",
 ]

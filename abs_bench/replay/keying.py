@@ -8,13 +8,14 @@ replay (or a bus's answers) can be compared frame by frame.
 from __future__ import annotations
 
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, cast
+from typing import Any
 
 import can
 
 from .. import dbc
-from ..codec import Codec
+from ..codec import Codec, Decoded
 from ..errors import FrameDecodeError
 from ..protocol import BenchState
 
@@ -36,13 +37,23 @@ def sides(codec: Codec) -> dict[int, str]:
 
 @dataclass
 class RunInfo:
-    """One manoeuvre in a trace: its handshake values and how many sensor cycles it had."""
+    """One manoeuvre in a trace: its handshake values and how many sensor cycles it had.
+
+    ``inferred`` says how a run without a handshake was delimited (None: by ``ABS_BenchCtrl``).
+    """
 
     run_id: int | None
     lockstep: bool | None
     first_cycle_counter: int | None = None
     cycles: int = 0
     ended: bool = False
+    inferred: str | None = None
+    t_first: float | None = None
+    t_last: float | None = None
+
+
+#: Without a handshake, a pause this long between valid sensor frames starts a new run.
+RUN_GAP_S = 1.0
 
 
 class CycleTracker:
@@ -51,22 +62,34 @@ class CycleTracker:
     It follows the plant's frames the way the ECU session does: a new run on ``ABS_BenchCtrl``
     WaitingForEcu with a new run id, and one cycle per new sensor alive counter (a jump of up to
     8 counts is frames lost). The cycle is the unwrapped counter, so an ECU frame's
-    ``BrakeCmd_EchoCounter`` names the latest cycle with that counter.
+    ``BrakeCmd_EchoCounter`` names the latest cycle with that counter. Without any handshake a
+    run starts at the first valid sensor frame, and again after a pause of ``gap_s``.
+    Sensor frames that fail their E2E checks are counted per message (``bad_sensor``).
     """
 
-    def __init__(self, codec: Codec) -> None:
+    def __init__(self, codec: Codec, gap_s: float = RUN_GAP_S) -> None:
         self.codec = codec
+        self.gap_s = gap_s
         self.runs: list[RunInfo] = []
         self.handshake_seen = False
         self.u: int | None = None  # unwrapped alive counter of the newest sensor cycle
-        self._sensor_ids = {
-            codec.spec(n).frame_id for n in (dbc.WHEEL_SPEED, dbc.LONG_ACCEL, dbc.PLANT_TRUTH)
+        self._sensor = {
+            codec.spec(n).frame_id: n for n in (dbc.WHEEL_SPEED, dbc.LONG_ACCEL, dbc.PLANT_TRUTH)
         }
         self._bench_id = codec.spec(dbc.BENCH_CTRL).frame_id
+        self.bad_sensor: Counter[str] = Counter()  # name -> frames failing CRC or decoding
+        self.sensor_frames: Counter[str] = Counter()
 
     @property
     def run(self) -> int:
         return len(self.runs) - 1
+
+    @property
+    def cycle(self) -> int | None:
+        """The newest sensor cycle of the current run, counted from its first (0)."""
+        if self.u is None or not self.runs or self.runs[-1].first_cycle_counter is None:
+            return None
+        return self.u - self.runs[-1].first_cycle_counter
 
     def position(self) -> Position:
         """(run index, unwrapped counter of the newest cycle, that of the run's first cycle)."""
@@ -93,21 +116,39 @@ class CycleTracker:
             ):
                 cur.ended = True
             return
-        if msg.arbitration_id not in self._sensor_ids:
+        name = self._sensor.get(msg.arbitration_id)
+        if name is None:
             return
+        self.sensor_frames[name] += 1
         try:
             d = self.codec.decode(msg)
         except FrameDecodeError:
+            self.bad_sensor[name] += 1
             return
         if d.counter is None or d.crc_ok is False:
+            self.bad_sensor[name] += 1
             return
+        ts = float(msg.timestamp)
+        if not self.handshake_seen:
+            cur = self.runs[-1] if self.runs else None
+            if cur is None or (cur.t_last is not None and ts - cur.t_last > self.gap_s):
+                how = (
+                    "from the first valid sensor frame"
+                    if cur is None
+                    else f"after a {ts - (cur.t_last or ts):.3f} s pause in the sensor frames"
+                )
+                if cur is not None:
+                    cur.ended = True
+                self.runs.append(RunInfo(None, None, inferred=how))
+                self.u = None
         if not self.runs:
-            if self.handshake_seen:
-                return
-            self.runs.append(RunInfo(None, None))  # no handshake: replay starts the run
+            return  # a handshake was seen, but not this run's start
         run = self.runs[-1]
         if run.ended:
             return
+        if run.t_first is None:
+            run.t_first = ts
+        run.t_last = ts
         if self.u is None:
             self.u = d.counter
             run.first_cycle_counter = d.counter
@@ -119,7 +160,7 @@ class CycleTracker:
             run.cycles += delta
 
 
-@dataclass
+@dataclass(slots=True)
 class EcuFrame:
     """One decoded ECU frame, keyed by the run and sensor cycle it answers."""
 
@@ -129,8 +170,7 @@ class EcuFrame:
     occurrence: int
     timestamp: float
     where: str
-    signals: dict[str, float]
-    raw: dict[str, int]
+    signals: dict[str, Any]
     data: bytes
     crc_ok: bool | None
 
@@ -139,24 +179,38 @@ class EcuFrame:
         return (self.run, self.cycle, COMPARED.index(self.name), self.occurrence)
 
 
+FrameSink = Callable[[EcuFrame], None]
+
+
 class FrameStream:
     """ECU frames from one source (the recording, the replay, a bus's answers), keyed.
+
+    Nothing is held: each keyed frame goes to ``sink`` (the streaming comparison), except an
+    estimate waiting for the command that tells its cycle.
 
     A command is keyed by its echo counter, unwrapped along the stream: the cycle after the
     previous command's by the counter difference. This stays right however far the ECU lags
     behind the plant (on a loaded host, or a bus's answers). A run's first command, and one
     that would answer a cycle not sent yet, take the newest cycle with that counter instead.
-    An estimate is sent just before the command of the same cycle
-    (``ecu_app.session.encode_outputs``), so it takes the key of the next command.
+
+    An estimate carries no echo; it belongs to the ECU cycle of the command sent next to it,
+    before or after. If the stream's last command already answered the newest sensor cycle, the
+    estimate came after it and takes its cycle; otherwise it waits for the next command and
+    takes that one's. Its own alive counter is compared like any signal.
     """
 
-    def __init__(self, codec: Codec) -> None:
+    def __init__(self, codec: Codec, sink: FrameSink) -> None:
         self.codec = codec
-        self.frames: dict[tuple[int, int, int, int], EcuFrame] = {}
+        self.sink = sink
         self.undecodable: list[str] = []
-        self._occ: Counter[tuple[int, int, str]] = Counter()
-        self._pending: list[tuple[can.Message, Position, str]] = []
+        self.n_undecodable = 0
+        self.counts: Counter[str] = Counter()
+        self.crc_errors = 0
+        self._occ: dict[tuple[int, int, str], int] = {}
+        self._pending: list[tuple[Decoded, can.Message, Position, str]] = []
         self._last: dict[int, tuple[int, int]] = {}  # run -> (cycle, echo) of its last command
+        self._cmd_id = codec.spec(dbc.BRAKE_CMD).frame_id
+        self._est_id = codec.spec(dbc.ECU_ESTIMATE).frame_id
 
     @staticmethod
     def _cycle(pos: Position, echo: int | None) -> int:
@@ -168,16 +222,29 @@ class FrameStream:
         return u - ((u - echo) % 16) - u0
 
     def add(self, msg: can.Message, pos: Position, where: str) -> None:
+        fid = msg.arbitration_id
+        if fid != self._cmd_id and fid != self._est_id:
+            return
         try:
             d = self.codec.decode(msg)
         except FrameDecodeError as e:
-            self.undecodable.append(f"{where}: {e}")
+            self.n_undecodable += 1
+            if len(self.undecodable) < 10:
+                self.undecodable.append(f"{where}: {e}")
             return
-        name = d.spec.name
-        if name not in COMPARED:
-            return
-        if name == dbc.ECU_ESTIMATE:
-            self._pending.append((msg, pos, where))
+        self.counts[d.spec.name] += 1
+        self.crc_errors += int(d.crc_ok is False)
+        if fid == self._est_id:
+            last = self._last.get(pos[0])
+            if (
+                last is not None
+                and pos[1] is not None
+                and pos[2] is not None
+                and last[0] >= pos[1] - pos[2]  # the newest cycle's command came already
+            ):
+                self._put(d, msg, pos[0], last[0], where)
+                return
+            self._pending.append((d, msg, pos, where))
             return
         echo = int(d.signals["BrakeCmd_EchoCounter"])
         cycle = self._cycle(pos, echo)
@@ -187,42 +254,42 @@ class FrameStream:
             if along <= pos[1] - pos[2]:
                 cycle = along
         self._last[pos[0]] = (cycle, echo)
-        for m, p, w in self._pending:
+        for pd, m, p, w in self._pending:
             same_run = p[0] == pos[0]
-            self._put(m, p[0], cycle if same_run else self._cycle(p, None), w)
+            self._put(pd, m, p[0], cycle if same_run else self._cycle(p, None), w)
         self._pending.clear()
-        self._put(msg, pos[0], cycle, where)
+        self._put(d, msg, pos[0], cycle, where)
 
     def finish(self) -> None:
         """Key the estimates no command followed (the trace ended between the two)."""
-        for m, p, w in self._pending:
-            self._put(m, p[0], self._cycle(p, None), w)
+        for pd, m, p, w in self._pending:
+            self._put(pd, m, p[0], self._cycle(p, None), w)
         self._pending.clear()
 
-    def _put(self, msg: can.Message, run: int, cycle: int, where: str) -> None:
-        d = self.codec.decode(msg)
-        spec = d.spec
-        occ = self._occ[(run, cycle, spec.name)]
-        self._occ[(run, cycle, spec.name)] += 1
-        raw = cast(
-            dict[str, Any], spec.msg.decode(bytes(msg.data), decode_choices=False, scaling=False)
+    def _put(self, d: Decoded, msg: can.Message, run: int, cycle: int, where: str) -> None:
+        name = d.spec.name
+        k = (run, cycle, name)
+        occ = self._occ.get(k, 0)
+        self._occ[k] = occ + 1
+        if len(self._occ) > 4096:  # keys of long-finished cycles: keep memory bounded
+            for old in [x for x in self._occ if x[0] != run or x[1] < cycle - 256]:
+                del self._occ[old]
+        self.sink(
+            EcuFrame(
+                name,
+                run,
+                cycle,
+                occ,
+                float(msg.timestamp),
+                where,
+                d.signals,
+                bytes(msg.data),
+                d.crc_ok,
+            )
         )
-        f = EcuFrame(
-            spec.name,
-            run,
-            cycle,
-            occ,
-            float(msg.timestamp),
-            where,
-            {k: float(v) for k, v in d.signals.items()},
-            {k: int(v) for k, v in raw.items()},
-            bytes(msg.data),
-            d.crc_ok,
-        )
-        self.frames[f.key] = f
 
     def count(self, name: str) -> int:
-        return sum(1 for f in self.frames.values() if f.name == name)
+        return self.counts[name]
 
 
 def positions(frames: list[can.Message], codec: Codec) -> list[Position]:

@@ -16,10 +16,10 @@ from __future__ import annotations
 import dataclasses
 import time
 from collections import Counter
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any, Protocol, overload
 
 import can
 
@@ -28,8 +28,16 @@ from ..codec import Codec
 from ..errors import FrameDecodeError
 from ..protocol import strategy_of
 from ..trace import TraceReader
-from .compare import Tolerance, compare
-from .keying import COMPARED, CycleTracker, FrameStream, sides
+from .compare import (
+    DIFFERENT,
+    EXIT_CODES,
+    IDENTICAL,
+    NOT_COMPARABLE,
+    RowSink,
+    StreamingCompare,
+    Tolerance,
+)
+from .keying import COMPARED, RUN_GAP_S, CycleTracker, EcuFrame, FrameStream, sides
 
 
 class Session(Protocol):
@@ -59,14 +67,28 @@ class Session(Protocol):
         """Time passed until ``now`` [s] with no frame; the frames to send."""
 
 
-SessionFactory = Callable[[Codec, str], Session]
-"""``factory(codec, strategy)``: a fresh session, as the ECU node would build it."""
+class SessionFactory(Protocol):
+    """``factory(codec, strategy)``: a fresh session, as the ECU node would build it.
+
+    With ``torque_source`` (``--follow-recorded-torque``) the session's observer and controller
+    take the applied torque from it (``ecu_app.core.EcuCore.follow_torque``).
+    """
+
+    def __call__(
+        self, codec: Codec, strategy: str, torque_source: Callable[[int], float | None] | None = ...
+    ) -> Session: ...
 
 
-def detect_strategy(path: Path, codec: Codec) -> str | None:
-    """The strategy the recorded ECU announced in its first ``ABS_EcuStatus``, if any."""
+def detect_strategy(path: Path, codec: Codec, limit: int = 20_000) -> str | None:
+    """The strategy the recorded ECU announced in its first ``ABS_EcuStatus``, if any.
+
+    Only the first ``limit`` frames are read (the ECU announces itself at the handshake), so a
+    long trace is not read twice.
+    """
     sid = codec.spec(dbc.ECU_STATUS).frame_id
-    for msg in TraceReader(path, codec):
+    for i, msg in enumerate(TraceReader(path, codec)):
+        if i >= limit:
+            break
         if msg.arbitration_id == sid:
             try:
                 idx = int(codec.decode(msg).signals["EcuStatus_Strategy"])
@@ -81,24 +103,80 @@ class ReplayResult:
     """What a regression replay found; ``report`` is what report.json holds."""
 
     report: dict[str, Any]
-    recorded: FrameStream
-    replayed: FrameStream
+
+    @property
+    def verdict(self) -> str:
+        return str(self.report["comparison"]["verdict"])
+
+    @property
+    def exit_code(self) -> int:
+        return EXIT_CODES[self.verdict]
 
     @property
     def diverged(self) -> bool:
-        return bool(self.report["comparison"]["verdict"] == "diverged")
+        return self.verdict == DIFFERENT
+
+
+#: A command divergence before this manoeuvre time is "early": the sign of a trace this ECU
+#: build did not record (another implementation, or a wheel that answered other commands).
+EARLY_S = 0.5
+
+#: How far back a followed command is looked up (cycles): older than this, it is the last one
+#: seen before (the plant holds its last command).
+_FOLLOW_LOOKBACK = 64
+
+
+class RecordedTorque:
+    """The trace's commands by cycle, for ``--follow-recorded-torque``.
+
+    ``source(k)`` is the command the plant held when it closed cycle ``k - 1``: the newest
+    recorded ``ABS_BrakeCmd`` (valid CRC) answering a cycle up to ``k - 1``. A lockstep plant
+    closes a cycle with its answer; a real-time one with whatever came last, which this is too.
+    """
+
+    def __init__(self) -> None:
+        self.run = -1
+        self.by_cycle: dict[int, float] = {}
+        self.older: float | None = None
+        self.used = 0
+        self.lookups = 0
+
+    def on_frame(self, f: EcuFrame) -> None:
+        if f.name != dbc.BRAKE_CMD or f.crc_ok is False or f.cycle < 0:
+            return
+        if f.run != self.run:
+            self.run, self.by_cycle, self.older = f.run, {}, None
+        self.by_cycle[f.cycle] = float(f.signals["BrakeCmd_Torque"])
+        if len(self.by_cycle) > 2 * _FOLLOW_LOOKBACK:
+            for c in sorted(self.by_cycle)[:_FOLLOW_LOOKBACK]:
+                self.older = self.by_cycle.pop(c)
+
+    def __call__(self, k: int) -> float | None:
+        self.lookups += 1
+        d = self.by_cycle
+        for c in range(k - 1, k - 1 - _FOLLOW_LOOKBACK, -1):
+            v = d.get(c)
+            if v is not None:
+                self.used += 1
+                return v
+        return self.older
+
+
+Progress = Callable[[int], None]
+"""``progress(frames_read)``, called every few thousand frames and once at the end."""
 
 
 @dataclass
 class _Feed:
-    """The trace, frame by frame: plant frames to the session, ECU frames to the recording."""
+    """The trace, frame by frame: plant frames to the session, ECU frames to the comparison."""
 
     codec: Codec
     session: Session
     reader: TraceReader
     tracker: CycleTracker
-    recorded: FrameStream
-    replayed: FrameStream
+    cmp: StreamingCompare
+    follow: RecordedTorque | None
+    progress: Progress | None = None
     counts: Counter[str] = field(default_factory=Counter)
     bad_frames: list[str] = field(default_factory=list)
     ecu_reports: list[dict[str, Any]] = field(default_factory=list)
@@ -106,11 +184,26 @@ class _Feed:
 
     def __post_init__(self) -> None:
         self.sides = sides(self.codec)
-        self.ids = {self.codec.spec(n).frame_id: n for n in COMPARED}
+        self.ids = {self.codec.spec(n).frame_id for n in COMPARED}
+        self.recorded = FrameStream(self.codec, self._on_recorded)
+        self.replayed = FrameStream(self.codec, self._on_replayed)
+        self._pos: tuple[int, int | None] = (-1, None)
+
+    def _on_recorded(self, f: EcuFrame) -> None:
+        if self.follow is not None:
+            self.follow.on_frame(f)
+        self.cmp.add(0, f)
+
+    def _on_replayed(self, f: EcuFrame) -> None:
+        self.cmp.add(1, f)
 
     def run(self) -> None:
+        progress = self.progress
+        n = 0
         for msg in self.reader:
-            self.counts["frames"] += 1
+            n += 1
+            if progress is not None and n % 4096 == 0:
+                progress(n)
             if msg.is_error_frame or msg.is_remote_frame:
                 self.counts["error_or_remote_frames"] += 1
                 continue
@@ -118,42 +211,49 @@ class _Feed:
             if side is None:
                 self.counts["unknown_id_frames"] += 1
             elif side == "ECU":
-                self._recorded(msg)
+                if msg.arbitration_id in self.ids:
+                    self.recorded.add(msg, self.tracker.position(), self.reader.where())
+                else:
+                    self.counts["ecu_status_frames"] += 1
             else:
                 self._plant(msg)
-
-    def _recorded(self, msg: can.Message) -> None:
-        if msg.arbitration_id in self.ids:
-            self.recorded.add(msg, self.tracker.position(), self.reader.where())
-        else:
-            self.counts["ecu_status_frames"] += 1
+        self.counts["frames"] = n
+        if progress is not None:
+            progress(n)
 
     def _plant(self, msg: can.Message) -> None:
         self.counts["plant_frames_fed"] += 1
         spec = self.codec.spec_for_id(msg.arbitration_id)
-        if spec is not None and len(msg.data) != spec.dlc:
+        if spec is not None and len(msg.data) != spec.dlc and len(self.bad_frames) < 10:
             self.bad_frames.append(
                 f"{self.reader.where()}: {spec.name} with {len(msg.data)} data bytes "
                 f"where the DBC says {spec.dlc}"
             )
-        self.tracker.feed(msg)
-        ts = float(msg.timestamp)
+        tracker = self.tracker
+        runs_before = len(tracker.runs)
+        tracker.feed(msg)
         session = self.session
-        if session.state == 0 and not self.tracker.handshake_seen and self.tracker.runs:
-            session.start(0, lockstep=False)
-            self.notes.append(
-                "no ABS_BenchCtrl handshake in the trace: the replay started the run "
-                "at the first sensor frame, on the frames' timestamps (real-time base)"
-            )
-        runs_before = session.runs_done
+        if len(tracker.runs) != runs_before and tracker.runs[-1].inferred is not None:
+            if session.state != 0:
+                self.ecu_reports.append(session.end("inferred run boundary"))
+            session.start(len(tracker.runs) - 1, lockstep=False)
+        pos = (tracker.run, tracker.cycle)
+        if pos != self._pos:
+            self._pos = pos
+            self.cmp.advance(*pos)
+        ts = float(msg.timestamp)
+        runs_done = session.runs_done
         out = session.on_idle(ts) + session.on_frame(msg, ts)
-        if session.runs_done != runs_before:
+        if session.runs_done != runs_done:
             self.ecu_reports.append(session.report())
-        for f in out:
-            if f.arbitration_id in self.ids:
-                f.timestamp = ts
-                where = f"replay, answering {self.reader.where()}"
-                self.replayed.add(f, self.tracker.position(), where)
+        if out:
+            where = None
+            p = tracker.position()
+            for f in out:
+                if f.arbitration_id in self.ids:
+                    f.timestamp = ts
+                    where = where or f"replay, answering {self.reader.where()}"
+                    self.replayed.add(f, p, where)
 
     def finish(self, trace: Path) -> None:
         if self.counts["frames"] == 0:
@@ -162,23 +262,100 @@ class _Feed:
             self.ecu_reports.append(self.session.end("trace ended"))
         self.recorded.finish()
         self.replayed.finish()
-        for r in self.tracker.runs:
-            if r.lockstep is False:
-                self.notes.append(
-                    f"run {r.run_id} was recorded in real time: its ECU worked on arrival "
-                    "times and backlogs, which a trace does not hold, so expect differences"
-                )
+        self.cmp.finish()
 
 
-def _strategy(trace: Path, strategy: str | None, codec: Codec) -> tuple[str, str]:
-    """The strategy to replay with, and where it came from."""
+def _strategy(trace: Path, strategy: str | None, codec: Codec) -> tuple[str, str, str | None]:
+    """The strategy to replay with, where it came from, and the one the trace announced."""
     found = detect_strategy(trace, codec)
     source = (
         "--strategy"
         if strategy
         else ("the trace's ABS_EcuStatus" if found else "default (no ABS_EcuStatus in the trace)")
     )
-    return strategy or found or "ukf", source
+    return strategy or found or "ukf", source, found
+
+
+def _sensor_side(feed: _Feed) -> dict[str, Any]:
+    """Sensor frames failing their checks: in the trace, and as the replayed ECU saw them."""
+    t = feed.tracker
+    ecu: dict[str, dict[str, Any]] = {}
+    for rep in feed.ecu_reports:
+        for name, sup in (rep.get("supervision") or {}).items():
+            e = ecu.setdefault(name, {"frames": 0, "failed": {}, "lost_frames": 0, "timeouts": 0})
+            e["frames"] += int(sup.get("frames", 0))
+            e["lost_frames"] += int(sup.get("lost_frames", 0))
+            e["timeouts"] += len(sup.get("timeouts", []))
+            for k, v in (sup.get("counts") or {}).items():
+                if k != "ok" and v:
+                    e["failed"][k] = e["failed"].get(k, 0) + int(v)
+    return {
+        "trace_sensor_frames": dict(t.sensor_frames),
+        "trace_sensor_frames_failing_checks": dict(t.bad_sensor),
+        "ecu_supervision": ecu,
+        "ecu_cycles": sum(int(r.get("cycles", 0)) for r in feed.ecu_reports),
+        "ecu_failsafe_events": sum(len(r.get("failsafe_events", [])) for r in feed.ecu_reports),
+    }
+
+
+def _not_comparable(feed: _Feed, sensor: dict[str, Any]) -> str | None:
+    """Why nothing could be compared, if so."""
+    if not any(feed.recorded.counts[n] for n in COMPARED):
+        return "the trace holds no recorded ABS_BrakeCmd or ABS_EcuEstimate to compare with"
+    if not sensor["trace_sensor_frames"]:
+        return "the trace holds no plant-side sensor frames, so nothing drove the ECU"
+    if not any(feed.replayed.counts[n] for n in COMPARED):
+        bad = sensor["trace_sensor_frames_failing_checks"]
+        why = (
+            " ("
+            + ", ".join(f"{n} {k} of {sensor['trace_sensor_frames'][n]}" for n, k in bad.items())
+            + " sensor frames fail their E2E checks)"
+            if bad
+            else ""
+        )
+        return (
+            f"the replayed ECU ran {sensor['ecu_cycles']} cycles and sent no ABS_BrakeCmd or "
+            f"ABS_EcuEstimate{why}"
+        )
+    return None
+
+
+def _looks_foreign(
+    feed: _Feed, comparison: dict[str, Any], strategy: str, announced: str | None
+) -> list[str]:
+    """Why the trace does not look like this build's own lockstep recording."""
+    why = []
+    runs = feed.tracker.runs
+    if not feed.tracker.handshake_seen:
+        why.append("no ABS_BenchCtrl handshake")
+    if any(r.lockstep is False for r in runs):
+        why.append("recorded in real time (BenchCtrl_Lockstep 0)")
+    if announced is None:
+        why.append("no ABS_EcuStatus: the recording ECU did not say its strategy")
+    elif announced != strategy:
+        why.append(f"recorded with strategy {announced}, replayed with {strategy}")
+    fd = comparison.get("first_divergence")
+    if fd and fd.get("message") == dbc.BRAKE_CMD and fd.get("t_s", 1e9) < EARLY_S:
+        why.append(f"the commands differ already at t = {fd['t_s']:.3f} s")
+    return why
+
+
+def _drift(comparison: dict[str, Any]) -> str | None:
+    """How far the replay ran away from the recording, in the signals that say it."""
+    w = comparison.get("max_abs_diff") or {}
+    parts = []
+    for sig, unit in (
+        ("BrakeCmd_Torque", "Nm"),
+        ("EcuEstimate_VxHat", "m/s"),
+        ("EcuEstimate_ThetaHat", ""),
+    ):
+        x = w.get(sig)
+        if x and x["max_abs_diff"] > 0:
+            parts.append(
+                f"{sig} RMS {x['rms_diff']:.4g} {unit}, max {x['max_abs_diff']:.4g} {unit} at "
+                f"t = {x['t_s']:.3f} s".replace("  ", " ")
+            )
+    return "; ".join(parts) or None
 
 
 def replay(
@@ -189,40 +366,53 @@ def replay(
     tolerance: Tolerance | None = None,
     timeout_factor: float = 3.0,
     codec: Codec | None = None,
+    follow_recorded_torque: bool = False,
+    transient_s: float = 0.3,
+    rows: RowSink | None = None,
+    progress: Progress | None = None,
+    run_gap_s: float = RUN_GAP_S,
 ) -> ReplayResult:
     """Feed the trace's plant-side frames to a fresh ECU session and compare its outputs.
 
     ``session_factory(codec, strategy)`` builds the ECU (``timeout_factor`` is the one it was
     built with, for the report); tests inject one with other parameters to check that a
-    divergence is found.
+    divergence is found. The trace is streamed: memory stays bounded whatever its size, and
+    the frames compared go to ``rows(recorded, replayed)`` as they settle (the CSV writer).
     """
     codec = codec or Codec()
     tol = tolerance or Tolerance()
     trace = Path(trace)
-    strategy, strategy_source = _strategy(trace, strategy, codec)
-    session = session_factory(codec, strategy)
-    dt = codec.spec(dbc.WHEEL_SPEED).cycle_s
-    feed = _Feed(
-        codec,
-        session,
-        TraceReader(trace, codec),
-        CycleTracker(codec),
-        FrameStream(codec),
-        FrameStream(codec),
+    reader = TraceReader(trace, codec)
+    strategy, strategy_source, announced = _strategy(trace, strategy, codec)
+    follow = RecordedTorque() if follow_recorded_torque else None
+    session = (
+        session_factory(codec, strategy, torque_source=follow)
+        if follow is not None
+        else session_factory(codec, strategy)
     )
+    dt = codec.spec(dbc.WHEEL_SPEED).cycle_s
+    tracker = CycleTracker(codec, run_gap_s)
+    cmp = StreamingCompare(codec, tol, dt, transient_s, rows)
+    cmp.run_ids = _RunIds(tracker)
+    feed = _Feed(codec, session, reader, tracker, cmp, follow, progress)
     t_wall = time.perf_counter()
     feed.run()
     feed.finish(trace)
-    run_ids = [r.run_id for r in feed.tracker.runs]
-    comparison = compare(feed.recorded, feed.replayed, codec, tol, dt, run_ids)
+    wall = time.perf_counter() - t_wall
+    run_ids = [r.run_id for r in tracker.runs]
+    cmp.run_ids = run_ids
+    sensor = _sensor_side(feed)
+    comparison = cmp.result(feed.recorded, feed.replayed, _not_comparable(feed, sensor))
+    notes = _notes(feed, comparison, sensor, strategy, announced, follow)
     c = feed.counts
     report: dict[str, Any] = {
         "trace": str(trace),
-        "format": feed.reader.format_name,
+        "format": reader.format_name,
         "mode": "regression",
         "strategy": strategy,
         "strategy_source": strategy_source,
         "timeout_factor": timeout_factor,
+        "follow_recorded_torque": follow is not None,
         "frames_read": c["frames"],
         "plant_frames_fed": c["plant_frames_fed"],
         "ecu_status_frames_ignored": c["ecu_status_frames"],
@@ -231,11 +421,104 @@ def replay(
         "frames_not_matching_dbc": len(feed.bad_frames),
         "frames_not_matching_dbc_examples": feed.bad_frames[:10],
         "undecodable_ecu_frames": feed.recorded.undecodable[:10],
-        "runs": [dataclasses.asdict(r) for r in feed.tracker.runs],
-        "notes": feed.notes,
+        "runs": [dataclasses.asdict(r) for r in tracker.runs],
+        "run_boundaries": _boundaries(tracker),
+        "sensor_side": sensor,
+        "notes": notes,
         "comparison": comparison,
         "run_ids": run_ids,
         "ecu_reports": feed.ecu_reports,
-        "replay_wall_s": round(time.perf_counter() - t_wall, 3),
+        "replay_wall_s": round(wall, 3),
+        "frames_per_s": round(c["frames"] / wall) if wall > 0 else None,
     }
-    return ReplayResult(report, feed.recorded, feed.replayed)
+    if follow is not None:
+        report["followed_commands"] = {"cycles": follow.lookups, "from_a_command": follow.used}
+    return ReplayResult(report)
+
+
+class _RunIds(Sequence[int | None]):
+    """The tracker's run ids as a list-like, live while the trace is read."""
+
+    def __init__(self, tracker: CycleTracker) -> None:
+        self.t = tracker
+
+    def __len__(self) -> int:
+        return len(self.t.runs)
+
+    @overload
+    def __getitem__(self, i: int) -> int | None: ...
+    @overload
+    def __getitem__(self, i: slice) -> list[int | None]: ...
+    def __getitem__(self, i: int | slice) -> int | None | list[int | None]:
+        if isinstance(i, slice):
+            return [r.run_id for r in self.t.runs[i]]
+        return self.t.runs[i].run_id
+
+
+def _boundaries(t: CycleTracker) -> str:
+    """One line: how the runs were delimited."""
+    if t.handshake_seen:
+        return f"{len(t.runs)} run(s) from the ABS_BenchCtrl handshake"
+    if not t.runs:
+        return "no ABS_BenchCtrl handshake and no valid sensor frame: no run inferred"
+    parts = [
+        f"run {i} {r.inferred} (t = {r.t_first:.6f} .. {r.t_last:.6f} s, {r.cycles} cycles)"
+        for i, r in enumerate(t.runs)
+    ]
+    return (
+        f"no ABS_BenchCtrl handshake: {len(t.runs)} run(s) inferred from the sensor frames' "
+        f"alive counters and timestamps (a new run after a pause > {t.gap_s:g} s), real-time "
+        "clock: " + "; ".join(parts)
+    )
+
+
+def _notes(
+    feed: _Feed,
+    comparison: dict[str, Any],
+    sensor: dict[str, Any],
+    strategy: str,
+    announced: str | None,
+    follow: RecordedTorque | None,
+) -> list[str]:
+    notes = []
+    verdict = comparison["verdict"]
+    if not feed.tracker.handshake_seen:
+        notes.append(_boundaries(feed.tracker))
+    bad = sensor["trace_sensor_frames_failing_checks"]
+    if bad:
+        notes.append(
+            "sensor frames failing their E2E checks in the trace: "
+            + ", ".join(f"{n} {k} of {sensor['trace_sensor_frames'][n]}" for n, k in bad.items())
+        )
+    if sensor["trace_sensor_frames"] and sensor["ecu_cycles"] == 0:
+        notes.append(
+            "the replayed ECU ran 0 cycles: no sensor frame with a valid alive counter and CRC "
+            "ever started its clock, so it sent nothing, not even a fail-safe command"
+        )
+    if verdict not in (IDENTICAL, NOT_COMPARABLE):
+        for r in feed.tracker.runs:
+            if r.lockstep is False:
+                notes.append(
+                    f"run {r.run_id} was recorded in real time: its ECU worked on arrival "
+                    "times and backlogs, which a trace does not hold, so differences are expected"
+                )
+    why = _looks_foreign(feed, comparison, strategy, announced)
+    if follow is not None:
+        notes.append(
+            "followed the recorded torque: each cycle the replayed ECU's observer input and "
+            "actuator state were the recorded ABS_BrakeCmd as the plant applies it (capped by "
+            "the driver's ramp, through the actuator's rate and magnitude limits); its own "
+            "commands were computed and compared"
+        )
+    elif why and verdict == DIFFERENT:
+        drift = _drift(comparison)
+        notes.append(
+            "this trace does not look like this build's own lockstep recording ("
+            + "; ".join(why)
+            + "). The replayed ECU acts on its own new commands while the recorded wheel "
+            "answered the recorded ones, so it drifts"
+            + (f" ({drift})" if drift else "")
+            + ". Replay with --follow-recorded-torque to drive the observer and the controller "
+            "with the torque the trace says was applied."
+        )
+    return notes

@@ -21,7 +21,7 @@ from .. import dbc
 from ..codec import Codec
 from ..errors import BusError, ConfigError, FrameDecodeError
 from ..trace import TraceReader, TraceRecorder
-from .compare import Tolerance, compare
+from .compare import EXIT_CODES, RowSink, StreamingCompare, Tolerance
 from .keying import COMPARED, CycleTracker, FrameStream, Position, positions, sides
 
 if TYPE_CHECKING:
@@ -40,13 +40,20 @@ class BusTarget:
 class _AnswerSink:
     """Receives from every target bus (one thread each) and records what other nodes send."""
 
-    def __init__(self, path: Path, codec: Codec, positions: list[Position], plant_ids: set[int]):
+    def __init__(
+        self,
+        path: Path,
+        codec: Codec,
+        positions: list[Position],
+        plant_ids: set[int],
+        cmp: StreamingCompare,
+    ):
         self.rec = TraceRecorder(path)
         self.codec = codec
         self.positions = positions  # CycleTracker.position() after each sent frame
         self.sent = 0  # frames sent so far; the send loop sets it
         self.plant_ids = plant_ids
-        self.stream = FrameStream(codec)
+        self.stream = FrameStream(codec, lambda f: cmp.add(1, f))
         self.lock = threading.Lock()
         self.by_message: Counter[str] = Counter()
         self.received = 0
@@ -135,11 +142,17 @@ class _Plan:
     skipped: Counter[str] = field(default_factory=Counter)
 
 
-def _plan(trace: Path, targets: dict[str | None, BusTarget], codec: Codec) -> _Plan:
+def _plan(
+    trace: Path, targets: dict[str | None, BusTarget], codec: Codec, cmp: StreamingCompare
+) -> _Plan:
     """Each plant-side frame with the copy to send, its bus and its place in the trace."""
     side_of = sides(codec)
     ids = {codec.spec(n).frame_id for n in COMPARED}
-    p = _Plan(TraceReader(Path(trace), codec), CycleTracker(codec), FrameStream(codec))
+    p = _Plan(
+        TraceReader(Path(trace), codec),
+        CycleTracker(codec),
+        FrameStream(codec, lambda f: cmp.add(0, f)),
+    )
     for msg in p.reader:
         p.counts["frames"] += 1
         side = side_of.get(msg.arbitration_id)
@@ -207,8 +220,14 @@ class OntoBusResult:
     """What a replay onto a bus found; ``report`` is what report.json holds."""
 
     report: dict[str, Any]
-    recorded: FrameStream
-    answers: FrameStream
+
+    @property
+    def verdict(self) -> str:
+        return str(self.report["comparison"]["verdict"])
+
+    @property
+    def exit_code(self) -> int:
+        return EXIT_CODES[self.verdict]
 
 
 def play_onto_bus(
@@ -220,6 +239,7 @@ def play_onto_bus(
     skip_s: float = 60.0,
     tolerance: Tolerance | None = None,
     codec: Codec | None = None,
+    rows: RowSink | None = None,
 ) -> OntoBusResult:
     """Send the trace's plant-side frames with their recorded timing and record the answers.
 
@@ -227,15 +247,19 @@ def play_onto_bus(
     every frame. The timing error is the time ``bus.send`` returned minus the time
     ``MessageSync`` aimed at (its start plus the frame's recorded offset). The trace is read,
     decoded and keyed before the first frame goes out, so the send loop does nothing else (the
-    whole trace is held in memory). The answers go to ``out/answers.log``.
+    whole trace is held in memory). The answers go to ``out/answers.log``; the compared frames
+    to ``rows(recorded, answered)``.
     """
     codec = codec or Codec()
+    dt = codec.spec(dbc.WHEEL_SPEED).cycle_s
+    cmp = StreamingCompare(codec, tolerance or Tolerance(), dt, rows=rows)
     plant_ids = {i for i, s in sides(codec).items() if s == "Plant"}
-    p = _plan(trace, targets, codec)
+    p = _plan(trace, targets, codec, cmp)
+    cmp.run_ids = [r.run_id for r in p.tracker.runs]
     out.mkdir(parents=True, exist_ok=True)
     # where the sent plant traffic stood after each frame, for keying the answers
     sink = _AnswerSink(
-        out / "answers.log", codec, positions([m for m, *_ in p.frames], codec), plant_ids
+        out / "answers.log", codec, positions([m for m, *_ in p.frames], codec), plant_ids, cmp
     )
     sink.start(list({id(t): t for t in targets.values()}.values()))
     try:
@@ -248,14 +272,14 @@ def play_onto_bus(
     if sink.errors:
         raise BusError("; ".join(sink.errors))
     report = _report(trace, targets, out, p, sink, errors)
-    dt = codec.spec(dbc.WHEEL_SPEED).cycle_s
-    run_ids = [r.run_id for r in p.tracker.runs]
-    report["comparison"] = (
-        compare(p.recorded, sink.stream, codec, tolerance or Tolerance(), dt, run_ids)
-        if sink.stream.frames
-        else None
+    cmp.finish()
+    answered = sum(sink.stream.counts.values())
+    report["comparison"] = cmp.result(
+        p.recorded,
+        sink.stream,
+        None if answered else "no ECU answered with ABS_BrakeCmd or ABS_EcuEstimate",
     )
-    return OntoBusResult(report, p.recorded, sink.stream)
+    return OntoBusResult(report)
 
 
 def _report(
