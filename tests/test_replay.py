@@ -15,6 +15,7 @@ import shutil
 import subprocess
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 from types import ModuleType
 
@@ -146,7 +147,7 @@ def test_a_changed_controller_gain_is_found(run: Path, tmp_path: Path) -> None:
     assert c["max_abs_diff"]["BrakeCmd_EchoCounter"]["max_abs_diff"] == 0
     assert c["missing_in_replay"] == c["extra_in_replay"] == 0
     text = format_report(res.report)
-    assert "result: DIVERGED" in text
+    assert "result: DIFFERENT" in text
     assert f"first divergence: t = {fd['t_s']:.3f} s" in text and "BrakeCmd_Torque" in text
     # the same ECU build, injected the same way, is bit-exact: the factory is not the cause
     assert not _replay(
@@ -187,15 +188,155 @@ def test_exit_status_and_tolerance(run: Path, tmp_path: Path) -> None:
     assert fd["where"].endswith(f"edited.log:{line}")
     # 1 Nm allowed on the torque; counters, flags and states stay exact
     for tol in (["--tolerance", "BrakeCmd_Torque=1"], ["--tolerance", "1.5"]):
-        proc = run_cli("replay", str(trace), "--out", str(tmp_path / "b"), *tol)
+        proc = run_cli("replay", str(trace), "--out", str(tmp_path / "b"), "--overwrite", *tol)
         assert proc.returncode == 0, proc.stdout + proc.stderr
         assert "result: WITHIN TOLERANCE" in proc.stdout
     assert (
         "BrakeCmd_Counter"
         in _report(tmp_path / "b")["comparison"]["tolerance"]["discrete_signals_exact"]
     )
-    assert f"{rp.EXIT_DIVERGED} they differ" in run_cli("replay", "--help").stdout
+    help_text = " ".join(run_cli("replay", "--help").stdout.split())
+    assert f"{rp.EXIT_DIVERGED} DIFFERENT" in help_text
+    assert f"{rp.EXIT_NOT_COMPARABLE} NOT COMPARABLE" in help_text
     assert "unknown signal" in _error_line(run_cli("replay", str(trace), "--tolerance", "Nope=1"))
+
+
+def _rewrite(src: Path, dst: Path, keep: Callable[[str], str | None]) -> None:
+    """Copy a candump trace line by line through ``keep`` (None drops the line)."""
+    out = [x for x in (keep(ln) for ln in src.read_text().splitlines(keepends=True)) if x]
+    dst.write_text("".join(out))
+
+
+def _id(name: str) -> str:
+    return f" {Codec().spec(name).frame_id:03X}#"
+
+
+def test_a_trace_with_nothing_to_compare_is_not_comparable(run: Path, tmp_path: Path) -> None:
+    sensors_only = tmp_path / "sensors.log"
+    ecu = (_id(dbc.BRAKE_CMD), _id(dbc.ECU_ESTIMATE), _id(dbc.ECU_STATUS))
+    _rewrite(run / "trace.log", sensors_only, lambda ln: None if any(i in ln for i in ecu) else ln)
+    proc = run_cli("replay", str(sensors_only), "--out", str(tmp_path / "rp"))
+    assert proc.returncode == rp.EXIT_NOT_COMPARABLE == 4, proc.stdout + proc.stderr
+    assert "result: NOT COMPARABLE: the trace holds no recorded ABS_BrakeCmd" in proc.stdout
+    assert "first divergence" not in proc.stdout
+    c = _report(tmp_path / "rp")["comparison"]
+    assert c["verdict"] == "not comparable" and c["compared_total"] == 0
+    # the ECU still ran: its frames are counted as replayed
+    assert c["per_message"][dbc.BRAKE_CMD]["replayed"] == _cycles(run)
+
+
+def test_sensor_crc_failures_are_in_the_printed_report(run: Path, tmp_path: Path) -> None:
+    """Every ABS_WheelSpeed CRC wrong: the ECU never starts, and the report says so."""
+    codec = Codec()
+    wheel = _id(dbc.WHEEL_SPEED)
+
+    def corrupt(ln: str) -> str:
+        if wheel not in ln:
+            return ln
+        head, _, tail = ln.partition(wheel)
+        data, *rest = tail.split(maxsplit=1)
+        bad = codec.spec(dbc.WHEEL_SPEED).corrupt_crc(bytes.fromhex(data))
+        return head + wheel + bad.hex().upper() + (" " + rest[0] if rest else "\n")
+
+    bad = tmp_path / "bad_crc.log"
+    _rewrite(run / "trace.log", bad, corrupt)
+    proc = run_cli("replay", str(bad), "--out", str(tmp_path / "rp"))
+    r = _report(tmp_path / "rp")
+    n = _cycles(run)
+    side = r["sensor_side"]
+    assert side["trace_sensor_frames_failing_checks"] == {dbc.WHEEL_SPEED: n}
+    assert f"{dbc.WHEEL_SPEED} {n} of {n}" in proc.stdout
+    assert "the replayed ECU ran 0 cycles" in proc.stdout
+    assert proc.returncode == rp.EXIT_NOT_COMPARABLE, proc.stdout + proc.stderr
+    assert "NOT COMPARABLE: the replayed ECU ran 0 cycles" in proc.stdout
+    assert "fail their E2E checks" in proc.stdout
+
+
+def test_a_trace_without_handshake_says_how_runs_were_inferred(run: Path, tmp_path: Path) -> None:
+    bench, status = _id(dbc.BENCH_CTRL), _id(dbc.ECU_STATUS)
+    lines = [
+        ln
+        for ln in (run / "trace.log").read_text().splitlines(keepends=True)
+        if bench not in ln and status not in ln
+    ]
+    one = tmp_path / "one.log"
+    one.write_text("".join(lines))
+    proc = run_cli("replay", str(one), "--out", str(tmp_path / "a"))
+    r = _report(tmp_path / "a")
+    assert len(r["runs"]) == 1 and r["runs"][0]["inferred"] == "from the first valid sensor frame"
+    line = next(ln for ln in proc.stdout.splitlines() if ln.startswith("  runs: no ABS_BenchCtrl"))
+    assert "1 run(s) inferred from the sensor frames' alive counters and timestamps" in line
+    assert "run 0 from the first valid sensor frame" in line
+    assert r["run_ids"] == [None]
+    # a second copy 5 s later: two runs, the second after the pause
+    msgs = list(can.io.CanutilsLogReader(io.StringIO("".join(lines))))
+    shift = float(msgs[-1].timestamp) - float(msgs[0].timestamp) + 5.0
+    for m in list(msgs):
+        msgs.append(
+            can.Message(
+                timestamp=float(m.timestamp) + shift,
+                arbitration_id=m.arbitration_id,
+                is_extended_id=m.is_extended_id,
+                data=m.data,
+            )
+        )
+    two = tmp_path / "two.log"
+    _make_fixtures().write_candump(msgs, two)
+    proc = run_cli("replay", str(two), "--out", str(tmp_path / "b"))
+    r = _report(tmp_path / "b")
+    assert [x["inferred"] for x in r["runs"]] == [
+        "from the first valid sensor frame",
+        r["runs"][1]["inferred"],
+    ]
+    assert r["runs"][1]["inferred"].startswith("after a 5.")
+    assert r["runs"][0]["cycles"] == r["runs"][1]["cycles"] == _cycles(run)
+    assert len(r["ecu_reports"]) == 2
+    assert "2 run(s) inferred" in proc.stdout
+    # both copies are this build's recording: the same frames come back, run by run
+    per = r["comparison"]["per_message"][dbc.BRAKE_CMD]
+    assert per["compared"] == 2 * _cycles(run)
+
+
+def test_out_is_checked_before_the_replay(run: Path, tmp_path: Path) -> None:
+    full = tmp_path / "full"
+    full.mkdir()
+    (full / "keep.txt").write_text("x")
+    err = _error_line(run_cli("replay", str(run / "trace.log"), "--out", str(full)))
+    assert "--out" in err and "not empty" in err and "--overwrite" in err
+    assert sorted(p.name for p in full.iterdir()) == ["keep.txt"]
+    (tmp_path / "file").write_text("x")
+    assert "is a file" in _error_line(
+        run_cli("replay", str(run / "trace.log"), "--out", str(tmp_path / "file"))
+    )
+    bad = ["--transient-s", "-1"]
+    assert "--transient-s" in _error_line(
+        run_cli("replay", str(run / "trace.log"), "--out", str(tmp_path / "t"), *bad)
+    )
+    proc = run_cli("replay", str(run / "trace.log"), "--out", str(full), "--overwrite")
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert not (full / "keep.txt").exists() and (full / "report.json").exists()
+    assert not list(tmp_path.glob(".*partial"))
+
+
+def test_first_divergence_after_the_transient_and_plots(run: Path, tmp_path: Path) -> None:
+    res = _replay(run / "trace.log", session_factory=_kp_changed(-150.0), transient_s=0.3)
+    c = res.report["comparison"]
+    fd, fa = c["first_divergence"], c["first_divergence_after_transient"]
+    assert fd["t_s"] < 0.3 <= fa["t_s"] and c["transient_s"] == 0.3
+    text = format_report(res.report)
+    assert "first after the 0.3 s start-up transient: t = " in text
+    proc = run_cli("replay", str(run / "trace.log"), "--out", str(tmp_path / "p"), "--plots")
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    png = tmp_path / "p" / "replay.png"
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 20_000
+
+
+def test_memory_stays_bounded_by_the_window(run: Path) -> None:
+    """The comparison holds a window of cycles, not the trace: peak frames held stay small."""
+    res = _replay(run / "trace.log")
+    c = res.report["comparison"]
+    assert c["compared_total"] > 500
+    assert c["peak_frames_held"] <= 4  # lockstep: each frame meets its partner at once
 
 
 # ---------------------------------------------------------------------------- other writers
@@ -377,7 +518,9 @@ def test_onto_bus_reproduces_the_frames_in_order(run: Path, tmp_path: Path, udp_
         )
     finally:
         listener.close()
-    assert proc.returncode == 0, proc.stdout + proc.stderr
+    # no ECU on this bus: nothing answered, nothing to compare
+    assert proc.returncode == rp.EXIT_NOT_COMPARABLE, proc.stdout + proc.stderr
+    assert "result: NOT COMPARABLE: no ECU answered" in proc.stdout
     sent = _plant_frames(short)
     assert [(m.arbitration_id, bytes(m.data)) for m in listener.frames] == sent
     r = _report(tmp_path / "rp")
@@ -388,7 +531,7 @@ def test_onto_bus_reproduces_the_frames_in_order(run: Path, tmp_path: Path, udp_
     assert t["p50_us"] <= t["p99_us"] <= t["max_us"]
     assert "send timing error (actual - intended, us)" in proc.stdout
     assert (tmp_path / "rp" / "answers.log").exists()
-    assert r["comparison"] is None  # no ECU on this bus
+    assert r["comparison"]["verdict"] == rp.NOT_COMPARABLE
 
 
 def test_onto_bus_maps_interfaces_like_canplayer(run: Path, tmp_path: Path, udp_port: int) -> None:
@@ -411,7 +554,7 @@ def test_onto_bus_maps_interfaces_like_canplayer(run: Path, tmp_path: Path, udp_
         )
     finally:
         listener.close()
-    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert proc.returncode == rp.EXIT_NOT_COMPARABLE, proc.stdout + proc.stderr
     n = len(_plant_frames(two)) // 2
     r = _report(tmp_path / "rp")
     assert r["skipped_unmapped"] == {"vcan0": n} and r["frames_sent"] == n

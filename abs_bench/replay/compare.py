@@ -138,6 +138,7 @@ class StreamingCompare:
         self.n_extra: Counter[str] = Counter()
         self.first: dict[str, Any] | None = None
         self.first_after: dict[str, Any] | None = None
+        self.first_by_message: dict[str, dict[str, Any]] = {}
         self.peak_pending = 0
         self._stats: dict[str, dict[str, _SignalStats]] = {}
         for n in COMPARED:
@@ -199,6 +200,7 @@ class StreamingCompare:
         return {"t_s": _round(f.cycle * self.dt), "run": self.rid(f.run), "cycle": f.cycle}
 
     def _divergence(self, entry: dict[str, Any], f: EcuFrame) -> None:
+        self.first_by_message.setdefault(f.name, entry)
         if self.first is None:
             self.first = entry
         if self.first_after is None and f.cycle * self.dt >= self.transient_s - 1e-12:
@@ -239,7 +241,11 @@ class StreamingCompare:
             # in LSBs, so a limit of k LSB allows exactly k (float noise of the scale aside)
             if round(diff / st.scale) > st.limit / st.scale + 1e-9:
                 st.exceeded += 1
-                if self.first is None or self.first_after is None:
+                if (
+                    self.first is None
+                    or self.first_after is None
+                    or a.name not in self.first_by_message
+                ):
                     self._divergence(
                         {
                             **self._at(a),
@@ -313,6 +319,7 @@ class StreamingCompare:
             "first_divergence": self.first,
             "transient_s": self.transient_s,
             "first_divergence_after_transient": self.first_after,
+            "first_divergence_by_message": self.first_by_message,
             "max_abs_diff": worst,
             "recorded_crc_errors": recorded.crc_errors,
             "excluded_signals": _excluded(self.codec),

@@ -334,9 +334,9 @@ def _looks_foreign(
         why.append("no ABS_EcuStatus: the recording ECU did not say its strategy")
     elif announced != strategy:
         why.append(f"recorded with strategy {announced}, replayed with {strategy}")
-    fd = comparison.get("first_divergence")
-    if fd and fd.get("message") == dbc.BRAKE_CMD and fd.get("t_s", 1e9) < EARLY_S:
-        why.append(f"the commands differ already at t = {fd['t_s']:.3f} s")
+    fd = (comparison.get("first_divergence_by_message") or {}).get(dbc.BRAKE_CMD)
+    if fd and fd["t_s"] < EARLY_S:
+        why.append(f"the commands differ already at t = {fd['t_s']:.3f} s of the run")
     return why
 
 
@@ -351,9 +351,10 @@ def _drift(comparison: dict[str, Any]) -> str | None:
     ):
         x = w.get(sig)
         if x and x["max_abs_diff"] > 0:
+            u = f" {unit}" if unit else ""
             parts.append(
-                f"{sig} RMS {x['rms_diff']:.4g} {unit}, max {x['max_abs_diff']:.4g} {unit} at "
-                f"t = {x['t_s']:.3f} s".replace("  ", " ")
+                f"{sig} RMS {x['rms_diff']:.4g}{u}, max {x['max_abs_diff']:.4g}{u} at "
+                f"t = {x['t_s']:.3f} s"
             )
     return "; ".join(parts) or None
 
