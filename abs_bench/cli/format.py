@@ -152,7 +152,10 @@ def _format_regression(r: dict[str, Any]) -> list[str]:
     if s:
         lines.append("  sensor side as the replayed ECU saw it: " + _sensor_line(s))
     if r.get("frames_per_s"):
-        lines.append(f"  replayed in {r['replay_wall_s']:.1f} s ({r['frames_per_s']} frames/s)")
+        lines.append(
+            f"  replayed in {r['replay_wall_s']:.1f} s ({r['frames_per_s']} frames/s; "
+            f"{r.get('frames_per_cpu_s')} frames per CPU second)"
+        )
     return lines
 
 

@@ -77,8 +77,32 @@ class CycleTracker:
             codec.spec(n).frame_id: n for n in (dbc.WHEEL_SPEED, dbc.LONG_ACCEL, dbc.PLANT_TRUTH)
         }
         self._bench_id = codec.spec(dbc.BENCH_CTRL).frame_id
+        self._specs = {fid: codec.spec(n) for fid, n in self._sensor.items()}
+        self._counter_bits: dict[int, tuple[int, int]] = {}
+        for fid, spec in self._specs.items():
+            sig = spec.msg.get_signal_by_name(spec.counter_signal or "")
+            if sig.byte_order != "little_endian":
+                raise FrameDecodeError(f"{spec.name}: replay expects a little-endian counter")
+            self._counter_bits[fid] = (sig.start, (1 << sig.length) - 1)
         self.bad_sensor: Counter[str] = Counter()  # name -> frames failing CRC or decoding
         self.sensor_frames: Counter[str] = Counter()
+
+    def _counter(self, msg: can.Message) -> int | None:
+        """The alive counter of a sensor frame that passes its length and CRC check, else None.
+
+        Only the counter and the CRC matter here, so the payload is not decoded (this runs for
+        every plant frame of a trace, beside the ECU session's own decode).
+        """
+        spec = self._specs.get(msg.arbitration_id)
+        if spec is None:
+            return None
+        data = msg.data
+        if len(data) != spec.dlc:
+            return None
+        if spec.data_id_base is not None and data[0] != spec.crc_of(data):
+            return None
+        shift, mask = self._counter_bits[msg.arbitration_id]
+        return (int.from_bytes(data, "little") >> shift) & mask
 
     @property
     def run(self) -> int:
@@ -120,12 +144,8 @@ class CycleTracker:
         if name is None:
             return
         self.sensor_frames[name] += 1
-        try:
-            d = self.codec.decode(msg)
-        except FrameDecodeError:
-            self.bad_sensor[name] += 1
-            return
-        if d.counter is None or d.crc_ok is False:
+        counter = self._counter(msg)
+        if counter is None:
             self.bad_sensor[name] += 1
             return
         ts = float(msg.timestamp)
@@ -150,11 +170,11 @@ class CycleTracker:
             run.t_first = ts
         run.t_last = ts
         if self.u is None:
-            self.u = d.counter
-            run.first_cycle_counter = d.counter
+            self.u = counter
+            run.first_cycle_counter = counter
             run.cycles = 1
             return
-        delta = (d.counter - self.u) % 16
+        delta = (counter - self.u) % 16
         if 0 < delta <= 8:
             self.u += delta
             run.cycles += delta

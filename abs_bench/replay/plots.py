@@ -76,7 +76,8 @@ def draw(folder: Path, report: dict[str, Any], label: str = "replayed") -> Path:
             f"first after the {c.get('transient_s', 0):g} s transient",
         ),
     ]
-    for ax, (msg, sig, ylabel) in zip(axes, _PANELS, strict=True):
+    first_cmd = (c.get("first_divergence_by_message") or {}).get("ABS_BrakeCmd")
+    for i, (ax, (msg, sig, ylabel)) in enumerate(zip(axes, _PANELS, strict=True)):
         d = _columns(folder / CSV_NAMES[msg], sig, label, run)
         ax.plot(d["t"], d["recorded"], color="C0", lw=1.4, label="recorded")
         ax.plot(d["t"], d["other"], color="C2", lw=1.0, ls="--", label=label)
@@ -92,6 +93,14 @@ def draw(folder: Path, report: dict[str, Any], label: str = "replayed") -> Path:
                     ls=":",
                     label=f"{what}: t = {fd['t_s']:.3f} s ({where})",
                 )
+        if i == 0 and first_cmd and str(first_cmd.get("run")) == str(run):
+            ax.axvline(
+                first_cmd["t_s"],
+                color="C4",
+                lw=1.0,
+                ls="-.",
+                label=f"first command divergence: t = {first_cmd['t_s']:.3f} s",
+            )
         ax.legend(loc="best", fontsize=8)
     axes[-1].set_xlabel("manoeuvre time t [s] (cycle x 1 ms)")
     follow = " (following the recorded torque)" if report.get("follow_recorded_torque") else ""

@@ -396,10 +396,11 @@ def replay(
     cmp = StreamingCompare(codec, tol, dt, transient_s, rows)
     cmp.run_ids = _RunIds(tracker)
     feed = _Feed(codec, session, reader, tracker, cmp, follow, progress)
-    t_wall = time.perf_counter()
+    t_wall, t_cpu = time.perf_counter(), time.process_time()
     feed.run()
     feed.finish(trace)
     wall = time.perf_counter() - t_wall
+    cpu = time.process_time() - t_cpu
     run_ids = [r.run_id for r in tracker.runs]
     cmp.run_ids = run_ids
     sensor = _sensor_side(feed)
@@ -431,6 +432,9 @@ def replay(
         "ecu_reports": feed.ecu_reports,
         "replay_wall_s": round(wall, 3),
         "frames_per_s": round(c["frames"] / wall) if wall > 0 else None,
+        # on a shared host the wall clock says more about the others: CPU time is this replay's
+        "replay_cpu_s": round(cpu, 3),
+        "frames_per_cpu_s": round(c["frames"] / cpu) if cpu > 0 else None,
     }
     if follow is not None:
         report["followed_commands"] = {"cycles": follow.lookups, "from_a_command": follow.used}
