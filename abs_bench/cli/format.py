@@ -128,19 +128,22 @@ def format_report(r: dict[str, Any]) -> str:
 
 
 def _format_regression(r: dict[str, Any]) -> list[str]:
-    runs = (
-        ", ".join(
-            f"{x['run_id']} ("
-            + (
-                "no handshake"
-                if x["lockstep"] is None
-                else ("lockstep" if x["lockstep"] else "real time")
-            )
-            + f", {x['cycles']} cycles)"
-            for x in r["runs"]
+    def one(x: dict[str, Any]) -> str:
+        how = (
+            "no handshake"
+            if x["lockstep"] is None
+            else ("lockstep" if x["lockstep"] else "real time")
         )
-        or "none"
-    )
+        rid = "inferred" if x["run_id"] is None else x["run_id"]
+        return f"{rid} ({how}, {x['cycles']} cycles)"
+
+    all_runs = r["runs"]
+    shown = [one(x) for x in all_runs[:4]]
+    if len(all_runs) > 4:
+        shown.append(
+            f"... {len(all_runs)} runs, {sum(x['cycles'] for x in all_runs)} cycles in all"
+        )
+    runs = ", ".join(shown) or "none"
     follow = ", following the recorded torque" if r.get("follow_recorded_torque") else ""
     lines = [
         f"  ECU: strategy {r['strategy']} ({r['strategy_source']}), timeout factor "

@@ -87,6 +87,9 @@ EXIT_CODES = {IDENTICAL: 0, WITHIN_TOLERANCE: 0, DIFFERENT: 3, NOT_COMPARABLE: 4
 #: holds by then is missing in the other. Both streams are keyed by cycle, so this window is all
 #: the comparison keeps, whatever the trace's size.
 WINDOW_CYCLES = 64
+#: And whatever the keys say (a stream whose cycles never advance: no valid sensor frame), no
+#: more than this many frames wait per side; the oldest is settled one-sided first.
+MAX_HELD = 10_000
 
 RowSink = Callable[[EcuFrame | None, EcuFrame | None, int | None], None]
 """``rows(recorded, replayed, run_id)``: one settled key (either frame may be None)."""
@@ -162,6 +165,8 @@ class StreamingCompare:
             if key in mine:  # a repeat of a key (cannot happen: occurrences count up)
                 self._settle(key, side)
             mine[key] = f
+            if len(mine) > MAX_HELD:
+                self._settle(next(iter(mine)), side)
             n = len(self.pending[0]) + len(self.pending[1])
             if n > self.peak_pending:
                 self.peak_pending = n
