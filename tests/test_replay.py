@@ -6,6 +6,7 @@ replayed many ways; the shipped candump fixture is a whole high_mu run.
 
 from __future__ import annotations
 
+import csv
 import importlib.util
 import io
 import json
@@ -31,6 +32,7 @@ from abs_bench.cli.replay import ecu_session_factory
 from abs_bench.codec import Codec
 from abs_bench.errors import FrameDecodeError
 from abs_bench.params import ControllerParams
+from abs_bench.protocol import BrakeStatus
 
 FILES = Path(__file__).resolve().parent / "files"
 FIXTURE = FILES / "high_mu_lockstep_candump.log"
@@ -226,7 +228,7 @@ def test_a_trace_with_nothing_to_compare_is_not_comparable(run: Path, tmp_path: 
 
 
 def test_sensor_crc_failures_are_in_the_printed_report(run: Path, tmp_path: Path) -> None:
-    """Every ABS_WheelSpeed CRC wrong: the ECU never starts, and the report says so."""
+    """Every ABS_WheelSpeed CRC wrong: the ECU goes to fail-safe, and the report says so."""
     codec = Codec()
     wheel = _id(dbc.WHEEL_SPEED)
 
@@ -246,10 +248,17 @@ def test_sensor_crc_failures_are_in_the_printed_report(run: Path, tmp_path: Path
     side = r["sensor_side"]
     assert side["trace_sensor_frames_failing_checks"] == {dbc.WHEEL_SPEED: n}
     assert f"{dbc.WHEEL_SPEED} {n} of {n}" in proc.stdout
-    assert "the replayed ECU ran 0 cycles" in proc.stdout
-    assert proc.returncode == rp.EXIT_NOT_COMPARABLE, proc.stdout + proc.stderr
-    assert "NOT COMPARABLE: the replayed ECU ran 0 cycles" in proc.stdout
-    assert "fail their E2E checks" in proc.stdout
+    # the ECU saw them too: every wheel-speed frame counted, fail-safe from the first cycle
+    wheel_sup = side["ecu_supervision"][dbc.WHEEL_SPEED]
+    assert wheel_sup["failed"] == {"wrong_crc": n}
+    assert f"{dbc.WHEEL_SPEED} {n} frames (wrong_crc {n};" in proc.stdout
+    assert side["ecu_cycles"] > 0 and side["ecu_failsafe_events"] >= 1
+    assert "went to fail-safe" in proc.stdout and "failsafe_invalid" in proc.stdout
+    assert "does not look like" not in proc.stdout  # the sensor data explains the difference
+    rows = list(csv.DictReader(io.StringIO((tmp_path / "rp" / "commands.csv").read_text())))
+    statuses = {r["BrakeCmd_Status_replayed"] for r in rows if r["BrakeCmd_Status_replayed"]}
+    assert statuses == {str(int(BrakeStatus.FAILSAFE_INVALID))}
+    assert proc.returncode == rp.EXIT_DIVERGED, proc.stdout + proc.stderr
 
 
 def test_a_trace_without_handshake_says_how_runs_were_inferred(run: Path, tmp_path: Path) -> None:

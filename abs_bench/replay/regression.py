@@ -495,6 +495,15 @@ def _notes(
             "sensor frames failing their E2E checks in the trace: "
             + ", ".join(f"{n} {k} of {sensor['trace_sensor_frames'][n]}" for n, k in bad.items())
         )
+    events = [e for r in feed.ecu_reports for e in r.get("failsafe_events", [])]
+    if events:
+        e = events[0]
+        why_fs = f" ({e['reason']})" if e.get("reason") else ""
+        notes.append(
+            f"the replayed ECU went to fail-safe {len(events)} time(s), first {e['kind']} at "
+            f"t = {e['t_start']:.3f} s{why_fs}: it passed the driver's demand through, as a live "
+            "ECU does, so its frames differ from a recording made without that fault"
+        )
     if sensor["trace_sensor_frames"] and sensor["ecu_cycles"] == 0:
         notes.append(
             "the replayed ECU ran 0 cycles: no sensor frame with a valid alive counter and CRC "
@@ -515,7 +524,7 @@ def _notes(
             "the driver's ramp, through the actuator's rate and magnitude limits); its own "
             "commands were computed and compared"
         )
-    elif why and verdict == DIFFERENT:
+    elif why and verdict == DIFFERENT and not events:
         drift = _drift(comparison)
         notes.append(
             "this trace does not look like this build's own lockstep recording ("
