@@ -9,6 +9,13 @@ timestamps.
 
 The session is anything that speaks frames as :class:`Session` says; the caller builds it
 (``abs-bench replay`` builds ``ecu_app.session.EcuSession``), so this library knows no node.
+
+The trace is streamed: both streams are keyed by cycle, so the comparison keeps only a window of
+unsettled cycles and the CSV rows are written as they settle; memory does not grow with the
+trace. A trace this build did not record (another implementation, a rig) drifts when replayed
+as is, because its wheel answered other commands: with ``follow_recorded_torque`` the session's
+observer and controller take the recorded commands as the applied torque (:class:`RecordedTorque`
+and ``ecu_app.core.EcuCore.follow_torque``), and the ECU's own commands are still compared.
 """
 
 from __future__ import annotations
