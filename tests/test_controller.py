@@ -4,7 +4,7 @@ import pytest
 
 from abs_bench.errors import ConfigError
 from abs_bench.params import ActuatorParams, ControllerParams, VehicleParams
-from ecu_app.controller import SlipController, reference_slip
+from ecu_app.controller import SlipController, reference_slip, slip_map
 
 VP, AP = VehicleParams(), ActuatorParams()
 
@@ -80,22 +80,23 @@ def test_hand_back_below_one_metre_per_second():
 
 
 def test_reference_slip_map_interpolates():
-    cp = ControllerParams()
-    assert reference_slip(1.0, cp) == pytest.approx(0.2)
-    assert reference_slip(4.0, cp) == pytest.approx(0.113)
-    assert reference_slip(3.0, cp) == pytest.approx((0.148 + 0.113) / 2)
-    assert reference_slip(10.0, cp) == pytest.approx(0.104)
+    m = slip_map(VP)
+    assert reference_slip(1.0, m) == pytest.approx(0.200, abs=5e-4)
+    assert reference_slip(4.0, m) == pytest.approx(0.113, abs=5e-4)
+    assert reference_slip(3.0, m) == pytest.approx(
+        0.1261, abs=1e-4
+    )  # the peak, not the chord 0.1305
+    assert reference_slip(10.0, m) == m.lam[-1]
 
 
 def test_reference_slip_equals_numpy_interp() -> None:
     """The hand-written interpolation (no numpy in the hot path) is np.interp, bit for bit."""
     import numpy as np
 
-    cp = ControllerParams()
-    thetas = [*np.linspace(0.0, 6.0, 601).tolist(), *cp.slip_map_theta]
-    for th in thetas:
-        assert reference_slip(th, cp) == float(np.interp(th, cp.slip_map_theta, cp.slip_map_lambda))
-    assert np.isnan(reference_slip(float("nan"), cp))
+    m = slip_map(VP)
+    for th in [*np.linspace(0.0, 6.0, 601).tolist(), *m.theta[::50]]:
+        assert reference_slip(th, m) == float(np.interp(th, m.theta, m.lam))
+    assert np.isnan(reference_slip(float("nan"), m))
 
 
 def test_slip_is_the_model_definition() -> None:
