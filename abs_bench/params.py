@@ -116,9 +116,10 @@ class ControllerParams:
     activation_slip: float = 0.2
     handback_speed_mps: float = 1.0
     dt_s: float = 1e-3
-    # slip at the peak of the steady-state mu(lambda) curve at 15 m/s, per theta (SPEC 4)
-    slip_map_theta: tuple[float, ...] = (0.5, 1.0, 2.0, 4.0, 5.0)
-    slip_map_lambda: tuple[float, ...] = (0.294, 0.200, 0.148, 0.113, 0.104)
+    # lambda_d(theta) is the peak of the steady-state mu(lambda) curve, computed from the
+    # ECU's model at this representative speed and tyre stiffness (SPEC 4)
+    slip_map_speed_mps: float = 15.0
+    slip_map_sigma0_per_m: float = 110.0
     vref_lambda_d: float = 0.1
     vref_a_lim_mps2: float = 1.1 * 9.8
     vref_filter_tau_s: float = 0.005
@@ -133,7 +134,7 @@ class ControllerParams:
         _check("ControllerParams", "dt_s", self.dt_s, 1e-5, 0.1)
         _check("ControllerParams", "vref_lambda_d", self.vref_lambda_d, 0.0, 0.9)
         _check("ControllerParams", "vref_a_lim_mps2", self.vref_a_lim_mps2, 0.1, 100.0)
-        if len(self.slip_map_theta) != len(self.slip_map_lambda) or len(self.slip_map_theta) < 2:
-            raise ConfigError("ControllerParams: slip map needs >= 2 matching points")
-        if list(self.slip_map_theta) != sorted(self.slip_map_theta):
-            raise ConfigError("ControllerParams: slip_map_theta must be increasing")
+        _check("ControllerParams", "slip_map_speed_mps", self.slip_map_speed_mps, 1.0, 100.0)
+        _check(
+            "ControllerParams", "slip_map_sigma0_per_m", self.slip_map_sigma0_per_m, 10.0, 1000.0
+        )

@@ -17,8 +17,9 @@ from abs_bench.params import ActuatorParams, ControllerParams, VehicleParams
 #: Where the computed map is taken (SPEC 4): the steady-state mu(lambda) curve at 15 m/s, with
 #: Table I's tyre stiffness (the ECU's nominal model; its sigma0 estimate starts elsewhere on
 #: purpose), over the observer's theta box.
-SLIP_MAP_SPEED_MPS = 15.0
-SLIP_MAP_SIGMA0_PER_M = 110.0
+# the defaults live in ControllerParams; these names serve callers that have no params object
+SLIP_MAP_SPEED_MPS = ControllerParams.slip_map_speed_mps
+SLIP_MAP_SIGMA0_PER_M = ControllerParams.slip_map_sigma0_per_m
 SLIP_MAP_THETA_RANGE = (0.5, 5.0)
 SLIP_MAP_THETA_STEP = 0.005
 

@@ -76,7 +76,9 @@ class EcuCore:
         self.ctrl = SlipController(self.cp, self.op.actuator, self.op.vehicle)
         self.torque_lsb = torque_lsb
         # lambda_d(theta) from the model, once (SPEC 4); cached across ECUs with these params
-        self.slip_map = slip_map(self.op.vehicle)
+        self.slip_map = slip_map(
+            self.op.vehicle, self.cp.slip_map_speed_mps, self.cp.slip_map_sigma0_per_m
+        )
         self.torque_source: TorqueSource | None = None
         self.start()
 

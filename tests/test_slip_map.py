@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from abs_bench.model import steady_state_mu
-from abs_bench.params import ControllerParams, VehicleParams
+from abs_bench.params import VehicleParams
 from ecu_app.controller import (
     SLIP_MAP_SIGMA0_PER_M,
     SLIP_MAP_SPEED_MPS,
@@ -16,11 +16,14 @@ from ecu_app.controller import (
 from ecu_app.core import CycleInput, EcuCore
 
 VP = VehicleParams()
+# SPEC 4: the slip at the peak of the steady-state mu curve at 15 m/s, rounded to 3 decimals
+SPEC_THETA = (0.5, 1.0, 2.0, 4.0, 5.0)
+SPEC_LAMBDA = (0.294, 0.200, 0.148, 0.113, 0.104)
 
 
 @pytest.mark.parametrize(
     ("theta", "expected"),
-    list(zip(ControllerParams().slip_map_theta, ControllerParams().slip_map_lambda, strict=True)),
+    list(zip(SPEC_THETA, SPEC_LAMBDA, strict=True)),
 )
 def test_the_map_gives_specs_five_points(theta: float, expected: float) -> None:
     """SPEC's figures are rounded to 3 decimals: the computed peak is within half of 0.001."""
@@ -29,14 +32,13 @@ def test_the_map_gives_specs_five_points(theta: float, expected: float) -> None:
 
 def test_between_the_points_it_is_the_true_peak_not_the_chord() -> None:
     """The five-point chord overshoots by up to 0.008 (theta 0.9); the map holds the peak."""
-    cp = ControllerParams()
     lam = np.linspace(0.01, 0.6, 590_001)  # 1e-6 steps: an independent brute-force peak
     m = slip_map(VP)
     for theta in (0.9, 1.5, 2.5, 3.0, 4.5):
         mu = steady_state_mu(lam, SLIP_MAP_SPEED_MPS, theta, SLIP_MAP_SIGMA0_PER_M, VP)
         peak = float(lam[np.argmax(mu)])
         assert reference_slip(theta, m) == pytest.approx(peak, abs=2e-5), theta
-        chord = float(np.interp(theta, cp.slip_map_theta, cp.slip_map_lambda))
+        chord = float(np.interp(theta, SPEC_THETA, SPEC_LAMBDA))
         if theta < 4.0:  # what the map fixes: the chord's overshoot (issue 12: up to 0.008)
             assert chord - peak > 0.002, theta
 
