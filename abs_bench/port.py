@@ -10,7 +10,9 @@ session gives, so both sides inject them at the same layer.
 from __future__ import annotations
 
 import time
+from collections import deque
 from collections.abc import Callable
+from typing import Any
 
 import can
 
@@ -19,6 +21,10 @@ from .codec import Codec
 from .faults import FaultInjector
 from .timing import BusLoadMeter
 from .trace import TraceRecorder
+
+#: An echo is queued within microseconds, but a stalled process (a loaded host) reads it late:
+#: only a frame sent longer ago than this is taken as never echoed.
+ECHO_WINDOW_S = 10.0
 
 
 def own_frame_ids(codec: Codec, side: str) -> frozenset[int]:
@@ -55,14 +61,29 @@ class Port:
         self.faults_on = False
         self.fault_time: Callable[[], float] = lambda: 0.0
         self.own_echoes = 0
+        self.own_echo_s = 0.0  # time of the echoes received by non-blocking calls
+        self._echo_polls = 0  # how many those were
         self.error_frames = 0
         self.received = 0
+        # only udp_multicast loops a node's frames back to it; elsewhere a frame of our own
+        # messages is another node's (a second plant or ECU), and the session must see it
+        self._loops_back = resolved.interface == "udp_multicast" or bool(
+            resolved.kwargs.get("receive_own_messages")
+        )
+        self._unechoed: dict[tuple[int, bytes], deque[float]] = {}
+        self.foreign_own_ids = 0
+        self._pruned_at = 0.0
 
     # ------------------------------------------------------------------ send
     def put(self, msg: can.Message) -> None:
         """Send one frame now, as it is (no faults): stamped, recorded, metered."""
         msg.timestamp = self.wall()
         send_frame(self.bus, self.resolved, msg)
+        if self._loops_back:
+            key = (msg.arbitration_id, bytes(msg.data))
+            self._unechoed.setdefault(key, deque()).append(time.perf_counter())
+            if len(self._unechoed) > 4096:  # echoes that never came: forget the stale ones
+                self._prune()
         if self.trace is not None:
             self.trace.log(msg, is_rx=False)
         if self.metering and self.meter is not None:
@@ -97,10 +118,16 @@ class Port:
     def recv(self, timeout: float) -> can.Message | None:
         """The next frame from another node (error frames included), or None on timeout.
 
-        Own echoes are dropped here; ``timeout`` bounds the whole call.
+        Own echoes are dropped here, counted, and the time they cost is summed (from the
+        receive call's return: python-can has already unpacked the datagram into a Message
+        before its ID can be seen, which is the part that cannot be cut from here);
+        ``timeout`` bounds the whole call.
         """
-        deadline = time.perf_counter() + timeout
+        clock = time.perf_counter
+        deadline = clock() + timeout
+        own = self.own_ids
         while True:
+            t_call = clock()
             msg = recv_frame(self.bus, self.resolved, timeout)
             if msg is None:
                 return None
@@ -109,16 +136,72 @@ class Port:
                 if self.trace is not None:
                     self.trace.log(msg)
                 return msg
-            if msg.arbitration_id in self.own_ids:
+            if msg.arbitration_id in own and self._is_echo(msg):
+                now = clock()
                 self.own_echoes += 1
-                timeout = max(0.0, deadline - time.perf_counter())
+                if timeout == 0.0:  # a blocking call may have waited for it: not a cost
+                    self.own_echo_s += now - t_call
+                    self._echo_polls += 1
+                timeout = max(0.0, deadline - now)
                 continue
+            if msg.arbitration_id in own:
+                self.foreign_own_ids += 1  # another node sends our messages: the session decides
             self.received += 1
             if self.trace is not None:
                 self.trace.log(msg)
             if self.metering and self.meter is not None:
                 self.meter.add(msg, timestamp=self.meter_time(msg))
             return msg
+
+    def _is_echo(self, msg: can.Message) -> bool:
+        """A frame we sent (same ID and payload, within ``ECHO_WINDOW_S``) coming back."""
+        if not self._loops_back:
+            return False
+        key = (msg.arbitration_id, bytes(msg.data))
+        q = self._unechoed.get(key)
+        now = time.perf_counter()
+        while q and now - q[0] > ECHO_WINDOW_S:
+            q.popleft()
+        if not q:
+            self._unechoed.pop(key, None)
+            return False
+        q.popleft()
+        if not q:
+            del self._unechoed[key]
+        return True
+
+    def _prune(self) -> None:
+        now = time.perf_counter()
+        if now - self._pruned_at < 1.0:
+            return
+        self._pruned_at = now
+        for key in [k for k, q in self._unechoed.items() if q[-1] < now - ECHO_WINDOW_S]:
+            del self._unechoed[key]
+
+    def echo_report(self, wall_s: float | None = None) -> dict[str, Any]:
+        """Own echoes received and dropped: count, and cost per echo timed on the receives
+        that did not block (a blocking one may have waited for it), times the count.
+
+        ``udp_multicast`` loops every frame back to its sender; turning the loop off
+        (``IP_MULTICAST_LOOP``) would deafen the other process on this host, so each process
+        pays for its own frames once, here, in the wait between cycles.
+        """
+        n = self._echo_polls
+        mean = self.own_echo_s / n if n else None
+        est = None if mean is None else mean * self.own_echoes
+        return {
+            "own_echoes": self.own_echoes,
+            "timed": n,
+            "mean_us": None if mean is None else round(1e6 * mean, 2),
+            "estimated_total_s": None if est is None else round(est, 6),
+            "estimated_share_of_wall": round(est / wall_s, 6)
+            if est is not None and wall_s
+            else None,
+        }
+
+    def reset_echo_stats(self) -> None:
+        """Start counting own echoes afresh (an ECU reports them per run)."""
+        self.own_echoes, self.own_echo_s, self._echo_polls = 0, 0.0, 0
 
     def drain(self) -> list[can.Message]:
         """Every frame already queued, without blocking (a real-time backlog)."""

@@ -2,11 +2,13 @@
 
 It serves one manoeuvre after another until stopped, starting fresh whenever the plant
 announces a new run, and writes each run's report (supervision, timing, fail-safe events) to
-``report_path`` when one is given.
+``report_path`` when one is given. It runs under the scheduling of its ``RealtimePolicy`` with
+the GC frozen after set-up (``abs_bench.realtime``), and its report records what was in force.
 """
 
 from __future__ import annotations
 
+import gc
 import logging
 import os
 import signal
@@ -18,6 +20,7 @@ from typing import Any, TextIO
 
 import can
 
+from abs_bench import realtime
 from abs_bench.bus import ResolvedBus
 from abs_bench.codec import Codec
 from abs_bench.faults import FaultInjector
@@ -29,6 +32,9 @@ from abs_bench.supervision import DEFAULT_TIMEOUT_FACTOR
 from .session import RECOVER_CYCLES, EcuSession
 
 log = logging.getLogger(__name__)
+
+OVERDUE_FRACTION = 0.8  # of a cycle: when EcuSession.on_idle runs an incomplete cycle
+POLL_WINDOW_S = 0.0005  # real time: how long after a cycle's expected frames to keep polling
 
 
 class EcuNode:
@@ -47,8 +53,11 @@ class EcuNode:
         timeout_factor: float = DEFAULT_TIMEOUT_FACTOR,
         recover_cycles: int = RECOVER_CYCLES,
         wall: Callable[[], float] = time.time,
+        policy: realtime.RealtimePolicy | None = None,
     ) -> None:
         self.resolved = resolved
+        self.policy = policy or realtime.RealtimePolicy()
+        self.process: dict[str, Any] = {}
         self.codec = codec or Codec()
         self.session = EcuSession(self.codec, strategy, timeout_factor, recover_cycles)
         self.faults = faults
@@ -60,6 +69,9 @@ class EcuNode:
         self.wall = wall
         self._stop = False
         self._last_status = -1.0
+        self._last_sensor_ts: float | None = None  # receive time of the newest sensor frame
+        self._poll_ahead = False
+        self._sensor_ids = frozenset(self.codec.spec(n).frame_id for n in self.session.needed)
         self.reports: list[dict[str, Any]] = []
 
     @property
@@ -83,7 +95,13 @@ class EcuNode:
             self._say(f"ecu: run {s.run_id}: ready ({s.strategy})")
         if s.runs_done != runs_before:
             self.port.faults_on = False
-            rep = {**s.report(), "faults": self.faults.summary() if self.faults else None}
+            rep = {
+                **s.report(),
+                "faults": self.faults.summary() if self.faults else None,
+                "process": self.process,
+                "own_echo": self.port.echo_report(s.cycles * s.dt or None),
+            }
+            self.port.reset_echo_stats()
             self.reports.append(rep)
             c = rep["compute_us"]
             self._say(
@@ -95,6 +113,8 @@ class EcuNode:
                 write_json_atomic(self.report_path, rep)
             if self.max_runs is not None and s.runs_done >= self.max_runs:
                 self._stop = True
+            elif not gc.isenabled():
+                gc.collect()  # between runs: what the loop left, while no cycle is due
 
     def serve(self) -> int:
         """Serve until stopped; returns the number of finished runs.
@@ -117,9 +137,50 @@ class EcuNode:
             f"ecu: {self.resolved.describe()}; strategy {s.strategy}; kernels ready in "
             f"{warm:.2f} s; waiting for the plant"
         )
+        applied = realtime.apply_policy(self.policy)
+        line = applied.refused_line("ecu")
+        if line:
+            self._say(line)
+        self.process = applied.report()
+        # polling ahead of the frames pays under SCHED_FIFO; under the normal scheduler the
+        # CPU it burns costs the process its wake-up preference on a busy machine
+        self._poll_ahead = self.process["policy"] != "SCHED_OTHER"
+        self.process["polls_ahead_of_frames"] = self._poll_ahead
+        try:
+            with realtime.gc_quiet(self.policy.gc_freeze):
+                self.process["gc_enabled_in_loop"] = gc.isenabled()
+                self.process["gc_frozen_objects"] = gc.get_freeze_count()
+                return self._loop()
+        finally:
+            applied.restore()
+
+    def _wait_s(self) -> float:
+        """How long the next receive may sleep.
+
+        Real time, running, under a real-time policy: the next cycle's frames are due one
+        period after the last ones; the loop sleeps until shortly before that and then polls
+        (``realtime.recv_timeout``), so a frame is taken when it lands instead of after a
+        wake-up; past the poll window it sleeps again. With a cycle half in, it polls for the
+        rest during the window, then sleeps until shortly before that cycle is overdue.
+        Otherwise 50 ms, which only paces the status frame and the stop flag.
+        """
+        s, p = self.session, self.session.pending
+        if s.lockstep or s.state != EcuStatusState.RUNNING:
+            return 0.05
+        now = self.wall()
+        if p is not None:  # the rest of the cycle is microseconds behind: poll for it
+            if now - p.t_first < POLL_WINDOW_S:
+                return 0.0
+            return realtime.recv_timeout(p.t_first + OVERDUE_FRACTION * s.dt - now)
+        if self._last_sensor_ts is None or not self._poll_ahead:
+            return 0.05
+        due = self._last_sensor_ts + s.dt - now
+        return realtime.recv_timeout(due) if due > -POLL_WINDOW_S else 0.05
+
+    def _loop(self) -> int:
+        s = self.session
         while not self._stop:
-            wait = 0.0002 if (s.pending is not None and not s.lockstep) else 0.05
-            msg = self.port.recv(wait)
+            msg = self.port.recv(self._wait_s())
             now = self.wall()
             before = (s.state, s.runs_done)
             if msg is not None:
@@ -127,6 +188,9 @@ class EcuNode:
                 if not s.lockstep:  # take the whole backlog, so the newest cycle wins
                     batch += self.port.drain()
                 batch = [m for m in batch if not m.is_error_frame]
+                for m in batch:
+                    if m.arbitration_id in self._sensor_ids and m.timestamp:
+                        self._last_sensor_ts = m.timestamp
                 self._send(s.on_batch(batch, now))
             else:
                 self._send(s.on_idle(now))

@@ -4,12 +4,18 @@ The bus and the clock are injected; the protocol is ``PlantSession`` and the phy
 ``PlantCore``. Lockstep advances to step k+1 only when the command answering step k has
 arrived (or a timeout passed), so a run is deterministic. Real time ticks on absolute 1 ms
 deadlines and uses the newest command, as a hardware rig would, counting the ticks whose answer
-was late or missing.
+was late or missing; it sleeps until shortly before each deadline and then polls.
+
+Both modes write the trace and ``truth.csv`` in the loop's slack (real time: after the cycle's
+answer; lockstep: while the ECU computes it), never on a thread whose GIL the loop would wait
+for, and run under ``PlantOptions.policy`` with the GC frozen (``abs_bench.realtime``). The
+summary records the scheduling in force and the real-time verdict.
 """
 
 from __future__ import annotations
 
 import contextlib
+import gc
 import math
 import random
 import shutil
@@ -23,7 +29,7 @@ from typing import Any, TextIO
 import can
 from tqdm import tqdm
 
-from abs_bench import __version__, dbc, kernels, rundir
+from abs_bench import __version__, dbc, kernels, realtime, rundir
 from abs_bench.bus import ResolvedBus
 from abs_bench.codec import Codec
 from abs_bench.errors import BusError, BusTimeoutError
@@ -38,6 +44,9 @@ from abs_bench.trace import TraceRecorder
 
 from .session import PlantSession
 
+PUMP_MARGIN_S = 0.0001  # writing in the slack stops this long before the polling starts
+LOCKSTEP_PUMP_S = 0.00015  # lockstep: writing per cycle while the answer is computed, at most
+
 
 @dataclass
 class PlantOptions:
@@ -48,6 +57,7 @@ class PlantOptions:
     progress: bool = True
     run_id: int | None = None
     extra_logs: tuple[Path, ...] = ()
+    policy: realtime.RealtimePolicy = realtime.RealtimePolicy()
 
 
 class PlantNode:
@@ -102,16 +112,29 @@ class PlantNode:
             self.port.meter_time = lambda m: core.t_s
         self._bar: tqdm | None = None
         self._next_line = 0.0
+        self.spin_s = 0.0 if self.lockstep else realtime.SPIN_S
+        self._pumps: tuple[Callable[[float, Callable[[], float]], None], ...] = ()
+        self.process: dict[str, Any] = {}
 
     # ------------------------------------------------------------------ bus edge
     def _recv_until(self, deadline: float, stop: Callable[[], bool] | None = None) -> None:
+        """Take frames until ``deadline``: asleep in the receive until ``spin_s`` before it,
+        then polling, so the wake-up latency of a sleep does not land on the deadline."""
+        spin, s = self.spin_s, self.session
         while True:
             if stop is not None and stop():
                 return
             # with no time left, still take what is already queued, without blocking
-            msg = self.port.recv(max(deadline - self.clock(), 0.0))
+            left = deadline - self.clock()
+            if spin and left > spin + PUMP_MARGIN_S and (s.answered() or s.cmd_timed_out):
+                for pump in self._pumps:  # the cycle's answer is in: write in the slack
+                    pump(deadline - spin - PUMP_MARGIN_S, self.clock)
+                left = deadline - self.clock()
+            msg = self.port.recv(realtime.recv_timeout(left, spin) if spin else max(left, 0.0))
             if msg is None:
-                return
+                if left <= 0.0 or not spin:
+                    return
+                continue
             if not msg.is_error_frame:
                 self.session.on_frame(msg)
 
@@ -141,17 +164,28 @@ class PlantNode:
     def run(self) -> dict[str, Any]:
         self.out.mkdir(parents=True, exist_ok=True)
         label = self.resolved.channel if self.resolved.interface == "socketcan" else "vcan0"
+        # the writers work in the loop's slack, never on a thread sharing the GIL with it
         self.port.trace = TraceRecorder(
-            [self.out / rundir.TRACE_LOG, *self.opt.extra_logs], label=label
+            [self.out / rundir.TRACE_LOG, *self.opt.extra_logs], label=label, threaded=False
         )
-        truth = rundir.TruthWriter(self.out / rundir.TRUTH_CSV)
+        truth = rundir.TruthWriter(self.out / rundir.TRUTH_CSV, threaded=False)
+        self._pumps = (truth.pump, self.port.trace.pump)
         t_start_wall = self.wall()
         aborted: str | None = None
         wall_s = math.nan
+        applied: realtime.Applied | None = None
         try:
             kernels.warm_up()  # compiled before the handshake: no JIT in the 1 ms loop
+            applied = realtime.apply_policy(self.opt.policy, realtime=not self.lockstep)
+            line = applied.refused_line("plant")
+            if line:
+                self._say(line)
+            self.process = applied.report()
             self.wait_for_ecu()
-            wall_s = self._manoeuvre(truth)
+            with realtime.gc_quiet(self.opt.policy.gc_freeze):
+                self.process["gc_enabled_in_loop"] = gc.isenabled()
+                self.process["gc_frozen_objects"] = gc.get_freeze_count()
+                wall_s = self._manoeuvre(truth)
         except KeyboardInterrupt:
             aborted = "interrupted"
             self._try_abort()
@@ -165,8 +199,12 @@ class PlantNode:
             self.port.metering = self.port.faults_on = False
             if self._bar is not None:
                 self._bar.close()
-            truth.close()
-            self.port.trace.close()
+            if applied is not None:
+                applied.restore()
+            try:
+                truth.close()
+            finally:
+                self.port.trace.close()
             summary = self._summary(truth.rows, wall_s, t_start_wall, aborted)
             rundir.write_summary(self.out, summary)
         return summary
@@ -190,7 +228,10 @@ class PlantNode:
                 # wait for the answer unless none can come: frames lost, or ECU silent
                 # (then pace at real time, so a live ECU is not flooded into a backlog)
                 wait = self.opt.lockstep_timeout_s if sent and not s.cmd_timed_out else self.dt
-                self._recv_until(self.clock() + wait, s.answered)
+                t_wait = self.clock()
+                for pump in self._pumps:  # write while the ECU computes its answer
+                    pump(t_wait + LOCKSTEP_PUMP_S, self.clock)
+                self._recv_until(t_wait + wait, s.answered)
             else:
                 self._recv_until(t0 + (k + 1) * self.dt)
             t_now = core.t_s if self.lockstep else s.t_of(self.wall())
@@ -276,7 +317,11 @@ class PlantNode:
                     round(cycles * self.dt / wall_s, 3) if finite and wall_s > 0 else None
                 ),
                 "timing": {
-                    "plant": s.report(),
+                    "plant": {
+                        **s.report(),
+                        "process": self.process,
+                        "own_echo": port.echo_report(wall_s if finite else None),
+                    },
                     "bus_load": bus_load_report(
                         port.meter,
                         dbc.predicted_bus_load(
@@ -287,6 +332,7 @@ class PlantNode:
                 },
                 "faults": {"plant": self.faults.summary() if self.faults else None},
                 "frames_received": port.received,
+                "foreign_own_id_frames": port.foreign_own_ids,
                 "error_frames": port.error_frames,
                 "decode_errors": s.decode_errors,
                 "started_at_unix": round(t_start_wall, 3),
@@ -294,4 +340,4 @@ class PlantNode:
                 "scenario_definition": scn.to_dict(),
             }
         )
-        return res
+        return realtime.with_verdict(res)
