@@ -63,8 +63,13 @@ def test_high_mu_ukf_equals_sil_lockstep(tmp_path: Path, udp_port: int) -> None:
 
 @pytest.mark.slow
 def test_mu_jump_oracle_with_sensor_drops_equals_sil(tmp_path: Path, udp_port: int) -> None:
-    """Faults at the send edge and the ECU's coasting cycles agree too (seeded drops)."""
-    fault = "drop:ABS_WheelSpeed:share=0.05"
+    """Faults at the send edge, late answers and the ECU's coasting cycles agree too.
+
+    Single lost frames only: after two lost in a row the bus plant waits one wall-clock
+    cycle for an answer that may or may not come in time, so a bus run with a random drop
+    share is not reproducible (the in-process loop always gets it in time).
+    """
+    faults = [f"drop:ABS_WheelSpeed:at={t},burst=1" for t in (0.2, 0.75, 1.3, 1.6, 2.1)]
     sil(
         tmp_path / "bus",
         udp_port,
@@ -74,16 +79,15 @@ def test_mu_jump_oracle_with_sensor_drops_equals_sil(tmp_path: Path, udp_port: i
         "oracle",
         "--duration",
         "2.5",
-        "--fault",
-        fault,
+        *(x for f in faults for x in ("--fault", f)),
         "--no-plots",
     )
     scn = dataclasses.replace(scenario.load("mu_jump_down"), duration_s=2.5)
-    opts = loop.LoopOptions(faults=(fault,), out_dir=tmp_path / "inproc")
+    opts = loop.LoopOptions(faults=tuple(faults), out_dir=tmp_path / "inproc")
     res = loop.run(scn, "oracle", opts)
-    hit = res.summary["faults"]["plant"]["frames_hit"][fault]
-    assert hit > 50  # the drops happened, and the ECU coasted over them
-    assert res.summary["timing"]["ecu"]["coasted_cycles"] > 0
+    assert set(res.summary["faults"]["plant"]["frames_hit"].values()) == {1}
+    assert res.summary["late_commands"] >= len(faults)  # each loss cost its cycle's answer
+    assert res.summary["timing"]["ecu"]["coasted_cycles"] >= len(faults)
     _compare(tmp_path / "bus", tmp_path / "inproc")
 
 

@@ -474,7 +474,7 @@ def _sample(
             f"{src}: run {i}: {where} {culprit} = {({**fixed, **params}).get(culprit)!r}: {e}"
         ) from e
     texts = list(faults)
-    where = ["faults"] * len(texts)
+    origin = ["faults"] * len(texts)
     for (kind, message), kv in fault_kv.items():
         kv = dict(kv)
         keys = ", ".join(f"faults.{kind}.{message}.{k}" for k in kv)
@@ -482,8 +482,8 @@ def _sample(
             "seed", int(_run_seed(seed, i, f"faults.{kind}.{message}").integers(2**31 - 1))
         )
         texts.append(_fault_text(kind, message, kv))
-        where.append(keys)
-    for t, w in zip(texts, where, strict=True):
+        origin.append(keys)
+    for t, w in zip(texts, origin, strict=True):
         try:
             faults_mod.parse(t, codec)
         except ConfigError as e:
