@@ -25,7 +25,7 @@ import can
 from abs_bench import __version__, dbc, rundir
 from abs_bench import faults as faults_mod
 from abs_bench.codec import Codec
-from abs_bench.errors import ConfigError
+from abs_bench.errors import BusTimeoutError, ConfigError
 from abs_bench.faults import FaultInjector
 from abs_bench.protocol import BenchState, EcuStatusState
 from abs_bench.scenario import Scenario
@@ -157,16 +157,16 @@ class InProcessLoop:
                 self._wire(held, to_plant=not from_plant)
 
     def _to_ecu(self, msg: can.Message) -> None:
-        """The ECU node's loop for one received frame: answer, then release held frames."""
+        """The ECU node's loop for one received frame: answer, release held frames, then arm
+        its faults on going ready (and disarm them when the run is over), in that order."""
         ecu = self.ecu
-        ready_before = ecu.state == EcuStatusState.READY
-        out = ecu.on_frame(msg, msg.timestamp)
-        if ecu.state == EcuStatusState.READY and not ready_before:
-            self.ecu_faults_on = True
-        if ecu.state == EcuStatusState.IDLE:
-            self.ecu_faults_on = False  # and disarms them when the run is over
-        self._send(out, from_plant=False)
+        state_before, runs_before = ecu.state, ecu.runs_done
+        self._send(ecu.on_frame(msg, msg.timestamp), from_plant=False)
         self._release(from_plant=False)
+        if ecu.state == EcuStatusState.READY and state_before != EcuStatusState.READY:
+            self.ecu_faults_on = True
+        if ecu.runs_done != runs_before:
+            self.ecu_faults_on = False
 
     def _plant_read(self, until_answered: bool) -> None:
         """The plant's receive loop: take frames until the cycle's answer (or the inbox) ends."""
@@ -216,7 +216,7 @@ class InProcessLoop:
         self._send([s.bench_ctrl(BenchState.WAITING_FOR_ECU)], from_plant=True)
         self._plant_read(until_answered=False)
         if not s.ecu_ready:
-            raise ConfigError("the in-process ECU did not answer WaitingForEcu")
+            raise BusTimeoutError("no ECU answered: the in-process ECU did not announce ready")
         self._send(s.start(time.time()), from_plant=True)
         self.metering = self.plant_faults_on = True
 

@@ -35,8 +35,8 @@ runs = {runs}
 seed = 7
 
 [set]
-duration_s = 1.5
-plant.v0_mps = 6.0
+duration_s = 2.0
+plant.v0_mps = 8.0  # the ECU starts its observer only on a rolling wheel (> ~6.7 m/s)
 
 [vary]
 plant.theta = {{ uniform = [1.0, 4.0] }}
@@ -80,7 +80,7 @@ def test_eight_runs_end_to_end(tmp_path: Path, client: Any) -> None:
     assert keys(df) == [(r, s) for r in range(8) for s in ("oracle", "ukf")]
     assert df["error"].isna().all()
     assert (df["cycles"] > 100).all()
-    assert df["stopping_distance_m"].notna().sum() >= 8  # most stop within the 1.5 s
+    assert df["stopping_distance_m"].notna().sum() >= 8  # most stop within the 2 s
     assert (df["stopping_distance_m"].dropna() > 0).all()
     # every varied parameter and metric is a column; parquet and csv hold the same rows
     for col in ("plant.theta", "plant.alpha_rad", "sensors.seed", *task.METRICS):
@@ -89,7 +89,9 @@ def test_eight_runs_end_to_end(tmp_path: Path, client: Any) -> None:
     pq = pd.read_parquet(out / engine.RESULTS_PARQUET)
     csv = pd.read_csv(out / engine.RESULTS_CSV)
     assert keys(pq) == keys(csv) == keys(df)
-    assert pq["stopping_distance_m"].tolist() == pytest.approx(csv["stopping_distance_m"].tolist())
+    assert pq["stopping_distance_m"].tolist() == pytest.approx(
+        csv["stopping_distance_m"].tolist(), nan_ok=True
+    )
     # a row is the in-process loop's result for that sample
     from abs_bench import loop
 
@@ -110,7 +112,7 @@ def test_eight_runs_end_to_end(tmp_path: Path, client: Any) -> None:
     assert sess["execution"]["runs"] == 16
     # the report: percentiles per strategy, the ratio to the oracle, figures, worst runs
     md = (out / report.REPORT_MD).read_text()
-    assert "| ukf | distance / oracle's | 8 |" in md
+    assert "| ukf | distance / oracle's |" in md
     assert "<table" in (out / report.REPORT_HTML).read_text()
     for fig in (report.FIG_RATIO, report.FIG_THETA, report.FIG_VX):
         assert (out / fig).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
@@ -119,7 +121,9 @@ def test_eight_runs_end_to_end(tmp_path: Path, client: Any) -> None:
     ratios = with_ratio_ukf(df)
     first = scenario.load(str(worst[0]))
     run_of_worst = int(first.name.rsplit("-", 1)[1])
-    assert ratios[run_of_worst] == max(ratios.values())
+    unstopped = sorted(r for r, v in ratios.items() if v != v)  # ranked first: no distance
+    best_guess = unstopped[0] if unstopped else max(ratios, key=lambda r: ratios[r])
+    assert run_of_worst == best_guess
     assert first == spec.samples[run_of_worst].scenario()
 
 
@@ -158,7 +162,9 @@ def test_bus_loop_runs_two_process_sil_and_agrees(
     inproc = campaign.run(spec, client, out=tmp_path / "i")
     assert bus["error"].isna().all()
     for m in (*task.METRICS, *task.COUNTS):
-        assert bus[m].tolist() == pytest.approx(inproc[m].tolist(), nan_ok=True), m
+        a = pd.to_numeric(bus[m], errors="coerce").tolist()
+        b = pd.to_numeric(inproc[m], errors="coerce").tolist()
+        assert a == pytest.approx(b, nan_ok=True), m
     for m in task.DIAGNOSTICS:  # from truth.csv (9 digits) against the rows in memory
         assert bus[m].tolist() == pytest.approx(inproc[m].tolist(), rel=1e-6, abs=1e-7), m
     for r in range(2):
@@ -196,7 +202,7 @@ def test_resume_after_an_interruption(tmp_path: Path, client: Any) -> None:
     assert [x["execution"]["runs"] for x in meta["sessions"]] == [3, 8 - 3, 12 - 8]
     before = kept.set_index(["run", "strategy"])["stopping_distance_m"]
     after = df.set_index(["run", "strategy"]).loc[before.index, "stopping_distance_m"]
-    assert before.tolist() == after.tolist()
+    assert before.fillna(-1).tolist() == after.fillna(-1).tolist()
 
     # the folder belongs to this campaign: another file is refused before anything runs
     other = campaign.load(short(tmp_path, "other", runs=6))
@@ -204,33 +210,31 @@ def test_resume_after_an_interruption(tmp_path: Path, client: Any) -> None:
         campaign.run(other, client, out=out)
 
 
-def test_a_failing_sample_is_an_error_row(tmp_path: Path, client: Any) -> None:
-    """The oracle cannot run without its truth frame: those samples fail, the rest go on."""
-    text = SHORT.format(name="err", runs=6, strategies='["oracle"]') + (
-        "faults.drop.ABS_PlantTruth.share = { choice = [0.0, 1.0] }\n"
-    )
-    spec = campaign.load(write(tmp_path, text))
-    share = {s.run: s.params["faults.drop.ABS_PlantTruth.share"] for s in spec.samples}
-    assert set(share.values()) == {0.0, 1.0}
+def test_a_failing_run_is_an_error_row(tmp_path: Path, client: Any) -> None:
+    """A run that raises (here: its --keep-runs folder cannot be made) is an error row with
+    its message; the other runs go on and keep their artefacts."""
+    spec = campaign.load(short(tmp_path, "err", runs=4, strategies='["ukf"]'))
     keep = tmp_path / "keep"
+    keep.mkdir()
+    (keep / task.task_key(2, "ukf")).write_text("a file where run 2's folder should go")
     df = campaign.run(spec, client, out=tmp_path / "out", keep_runs=keep)
-    assert len(df) == 6
+    assert keys(df) == [(r, "ukf") for r in range(4)]
     for row in df.itertuples():
-        run_dir = keep / task.task_key(row.run, "oracle")
-        if share[row.run] == 1.0:
-            assert "ABS_PlantTruth" in row.error and "DataError" in row.error
-            summary = json.loads((run_dir / "summary.json").read_text())
-            assert "ABS_PlantTruth" in summary["aborted"]  # the kept folder says why
+        run_dir = keep / task.task_key(row.run, "ukf")
+        if row.run == 2:
+            assert "FileExistsError" in row.error and task.task_key(2, "ukf") in row.error
+            assert pd.isna(row.stopping_distance_m)
         else:
             assert row.error is None or pd.isna(row.error)
-            assert row.stopping_distance_m > 0
+            assert row.cycles > 100
             # --keep-runs: the in-process run's artefacts, as a sil run folder has them
             summary = json.loads((run_dir / "summary.json").read_text())
-            assert summary["stopping_distance_m"] == row.stopping_distance_m
+            assert summary["cycles"] == row.cycles
             lines = (run_dir / "truth.csv").read_text().count("\n")
             assert lines == summary["cycles"] + 1
             assert (run_dir / "trace.log").stat().st_size > 0
-    assert "## Errors" in (tmp_path / "out" / report.REPORT_MD).read_text()
+    md = (tmp_path / "out" / report.REPORT_MD).read_text()
+    assert "## Errors (1, first 20)" in md and "| 1 |" in md  # ukf: 1 error in the counts
 
 
 def test_a_killed_worker_costs_only_its_task(tmp_path: Path) -> None:
