@@ -14,7 +14,7 @@ from pathlib import Path
 import cantools
 from cantools.database.can import Database, Message
 
-from .errors import DbcError
+from .errors import ConfigError, DbcError
 
 DBC_ENV = "ABS_BENCH_DBC"
 # shipped inside the package, so an installed wheel finds it; ``dbc/abs_bench.dbc`` at the top
@@ -150,6 +150,8 @@ def predicted_bus_load(
     ``cycle_scale`` stretches the 1 ms loop messages' cycle (e.g. 2.0 for a 500 Hz loop).
     Simulation-only messages count only with the strategy that needs them.
     """
+    if isinstance(bitrate, bool) or not isinstance(bitrate, int) or bitrate <= 0:
+        raise ConfigError(f"bit rate {bitrate!r} is not allowed: a positive integer in bit/s")
     db = db or load_database()
     rows = []
     for m in sorted(db.messages, key=lambda m: m.frame_id):

@@ -267,9 +267,11 @@ class PlantNode:
         res.update(
             {
                 "cycles": cycles,
-                "late_commands": tm.late + tm.missing,
-                "missing_commands": tm.missing,
-                "late_command_share": (tm.late + tm.missing) / cycles if cycles else None,
+                # a deadline miss is a cycle whose command came late or not at all
+                "deadline_misses": tm.late + tm.missing,
+                "late": tm.late,
+                "missing": tm.missing,
+                "deadline_miss_share": (tm.late + tm.missing) / cycles if cycles else None,
                 "fallback_cycles": tm.fallback_cycles,
                 "wall_time_s": round(wall_s, 3) if finite else None,
                 "realtime_factor": (

@@ -248,9 +248,10 @@ def realtime(duration_s: float) -> dict[str, object]:
     return {
         "scenario": "low_mu",
         "cycles": s["cycles"],
-        "late_command_share": s["late_command_share"],
-        "late": s["late_commands"],
-        "missing": s["missing_commands"],
+        "deadline_miss_share": s["deadline_miss_share"],
+        "deadline_misses": s["deadline_misses"],
+        "late": s["late"],
+        "missing": s["missing"],
         "rtt_us": t["plant"]["rtt_us"],
         "ecu_compute_us": t["ecu"].get("compute_us"),
         "stopping_distance_m": s["stopping_distance_m"],

@@ -43,7 +43,7 @@ def run_virtual(tmp_path, scenario="high_mu", strategy="ukf", name="run"):
 def test_closed_loop_on_virtual_bus(tmp_path):
     s = run_virtual(tmp_path)
     assert s["aborted"] is None and s["strategy"] == "ukf" and s["interface"] == "virtual"
-    assert s["late_commands"] == 0 and s["missing_commands"] == 0
+    assert s["deadline_misses"] == 0 and s["late"] == 0 and s["missing"] == 0
     assert s["fallback_cycles"] == 0
     assert 43.0 < s["stopping_distance_m"] < 46.5
     assert s["lock_fraction"] <= 0.01

@@ -150,8 +150,9 @@ def synthetic_run(run_dir: Path, strategy: str = "ukf", jump_s: float = 1.0) -> 
         "lock_fraction": 0.0,
         "peak_slip": 0.35,
         "cycles": 3000,
-        "late_commands": 0,
-        "missing_commands": 0,
+        "deadline_misses": 0,
+        "late": 0,
+        "missing": 0,
         "fallback_cycles": int(fallback.sum()),
         "scenario_definition": {"theta_steps": [{"t_s": jump_s, "theta": 4.0}]},
     }

@@ -26,7 +26,7 @@ def test_ukf_meets_the_quality_bars(tmp_path, udp_port, scenario):
     oracle = sil(tmp_path / "oracle", udp_port + 1, "--scenario", scenario, "--strategy", "oracle")
     for s in (ukf, oracle):
         assert s["interface"] == "udp_multicast" and s["mode"] == "lockstep" and s["seed"] == 1
-        assert s["missing_commands"] == 0 and s["fallback_cycles"] == 0
+        assert s["missing"] == 0 and s["fallback_cycles"] == 0
     assert ukf["strategy"] == "ukf" and oracle["strategy"] == "oracle"
     ratio = ukf["stopping_distance_m"] / oracle["stopping_distance_m"]
     assert abs(ratio - 1) <= 0.015, (ukf["stopping_distance_m"], oracle["stopping_distance_m"])

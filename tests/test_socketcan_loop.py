@@ -194,7 +194,7 @@ def test_realtime_on_vcan0_fills_the_timing_section_with_kernel_timestamps(tmp_p
         json.dumps(
             {
                 "cycles": s["cycles"],
-                "late_command_share": s["late_command_share"],
+                "deadline_miss_share": s["deadline_miss_share"],
                 "rtt_us": t["plant"]["rtt_us"],
                 "ecu_compute_us": t["ecu"]["compute_us"],
             }

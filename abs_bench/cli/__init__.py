@@ -19,6 +19,7 @@ from collections.abc import Sequence
 from .. import __version__
 from ..errors import AbsBenchError
 from . import busload, ecu, plant, replay, report, sil
+from ._guard import install_signal_handlers
 
 log = logging.getLogger(__name__)
 
@@ -45,6 +46,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         level=logging.DEBUG if a.debug else logging.WARNING,
         format="%(levelname)s %(name)s: %(message)s",
     )
+    install_signal_handlers()  # SIGTERM and SIGHUP end a run like Ctrl-C: folder complete
     try:
         return int(a.func(a))
     except KeyboardInterrupt:

@@ -20,6 +20,7 @@ from ..codec import Codec
 from ..errors import ConfigError
 from ..faults import FaultInjector, FaultSpec
 from ..protocol import MODES
+from ._guard import add_overwrite_arg, bitrate_arg, float_arg, int_arg, log_file_arg
 
 # TODO(lead): moves to abs_bench/protocol.py; the only definition until then
 
@@ -32,7 +33,7 @@ def add_bus_args(p: argparse.ArgumentParser) -> None:
     )
     g.add_argument("-i", "--interface", help="python-can interface, e.g. socketcan, pcan, kvaser")
     g.add_argument("-c", "--channel", help="channel, e.g. vcan0, can0, PCAN_USBBUS1")
-    g.add_argument("-b", "--bitrate", type=int, help="bit rate in bit/s (default 500000)")
+    g.add_argument("-b", "--bitrate", type=bitrate_arg, help="bit rate in bit/s (default 500000)")
     g.add_argument("--can-context", dest="can_context", help="python-can config context")
     g.add_argument(
         "--ignore-can-config",
@@ -57,6 +58,8 @@ def add_resolved_args(p: argparse.ArgumentParser, scenario: bool = False) -> Non
     p.add_argument("--resolved-bus", help=argparse.SUPPRESS)
     if scenario:
         p.add_argument("--resolved-scenario", help=argparse.SUPPRESS)
+        # the parent made --out and checked it (it already holds ecu.log)
+        p.add_argument("--prepared-out", action="store_true", help=argparse.SUPPRESS)
 
 
 def bus_config(a: argparse.Namespace) -> BusConfig:
@@ -103,9 +106,14 @@ def add_scenario_args(sp: argparse.ArgumentParser) -> None:
     )
     sp.add_argument("--mode", choices=MODES, default="realtime", help="default realtime")
     sp.add_argument("--out", help="run folder (default: a new folder under runs/)")
-    sp.add_argument("--seed", type=int, help="override the scenario's noise seed")
-    sp.add_argument("--duration", type=float, help="override the scenario's duration_s")
-    sp.add_argument("--wait-ecu", type=float, default=30.0, help="seconds to wait for the ECU (30)")
+    add_overwrite_arg(sp)
+    sp.add_argument("--seed", type=int_arg(0), help="override the scenario's noise seed")
+    sp.add_argument(
+        "--duration", type=float_arg(0.0), help="override the scenario's duration_s (> 0)"
+    )
+    sp.add_argument(
+        "--wait-ecu", type=float_arg(0.0), default=30.0, help="seconds to wait for the ECU (30)"
+    )
     sp.add_argument("-q", "--quiet", action="store_true", help="no progress lines")
     sp.add_argument("--no-table", action="store_true", help=argparse.SUPPRESS)
     sp.add_argument("--no-plots", action="store_true", help="skip the figures (fig_left/right.png)")
@@ -113,6 +121,7 @@ def add_scenario_args(sp: argparse.ArgumentParser) -> None:
         "--log",
         action="append",
         default=[],
+        type=log_file_arg,
         metavar="FILE",
         help="also record every frame to FILE, format by suffix (.log .asc .blf .csv ...)",
     )
@@ -150,7 +159,7 @@ def add_fault_args(sp: argparse.ArgumentParser) -> None:
     )
     sp.add_argument(
         "--timeout-factor",
-        type=float,
+        type=float_arg(0.0),
         default=3.0,
         help="receive timeout as a multiple of the DBC cycle time (default 3)",
     )

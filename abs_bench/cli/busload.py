@@ -7,11 +7,14 @@ from typing import Any
 
 from ..dbc import predicted_bus_load
 from ..protocol import STRATEGIES
+from ._guard import bitrate_arg
 
 
 def add_subparser(subparsers: Any) -> None:
     sp = subparsers.add_parser("busload", help="print the bus load the DBC implies")
-    sp.add_argument("-b", "--bitrate", type=int, default=500_000)
+    sp.add_argument(
+        "-b", "--bitrate", type=bitrate_arg, default=500_000, help="bit/s (default 500000)"
+    )
     sp.add_argument("--strategy", choices=STRATEGIES, default="ukf")
     sp.set_defaults(func=cmd_busload)
 

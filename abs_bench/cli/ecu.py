@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import signal
 from pathlib import Path
 from typing import Any
 
@@ -10,13 +11,16 @@ from ..bus import open_bus
 from ..codec import Codec
 from ..protocol import STRATEGIES
 from ._common import add_bus_args, add_fault_args, add_resolved_args, resolved_bus, side_faults
+from ._guard import int_arg, report_file_arg
 
 
 def add_subparser(subparsers: Any) -> None:
     sp = subparsers.add_parser("ecu", help="run the ECU application until stopped")
     sp.add_argument("--strategy", choices=STRATEGIES, default="ukf", help="default ukf")
-    sp.add_argument("--max-runs", type=int, help="exit after this many manoeuvres")
-    sp.add_argument("--report", help="write each run's ECU report (JSON) to this file")
+    sp.add_argument("--max-runs", type=int_arg(1), help="exit after this many manoeuvres")
+    sp.add_argument(
+        "--report", type=report_file_arg, help="write each run's ECU report (JSON) to this file"
+    )
     add_fault_args(sp)
     add_bus_args(sp)
     add_resolved_args(sp)
@@ -42,6 +46,7 @@ def cmd_ecu(a: argparse.Namespace) -> int:
             timeout_factor=a.timeout_factor,
         )
         install_signal_handlers(node)
+        signal.signal(signal.SIGHUP, signal.getsignal(signal.SIGTERM))  # a closed terminal
         node.serve()
     finally:
         bus.shutdown()

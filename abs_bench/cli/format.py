@@ -25,8 +25,9 @@ def format_summary(s: dict[str, Any], out: Path) -> str:
         f"after jump {f('theta_settle_after_jump_s', ' s', '.3f')}  "
         f"sigma0 final error {f('sigma0_final_error_pct', ' %', '.1f')}",
         f"  lock fraction {f('lock_fraction', '', '.4f')}  peak slip {f('peak_slip', '', '.3f')}",
-        f"  cycles {s['cycles']}  late/missing commands {s['late_commands']}/"
-        f"{s.get('missing_commands')}  realtime factor {f('realtime_factor', 'x', '.2f')}",
+        f"  cycles {s['cycles']}  deadline misses {s.get('deadline_misses')} (late "
+        f"{s.get('late')}, missing {s.get('missing')})  realtime factor "
+        f"{f('realtime_factor', 'x', '.2f')}",
         f"  run folder: {out}",
     ]
     if s.get("aborted"):

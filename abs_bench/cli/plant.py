@@ -20,6 +20,7 @@ from ._common import (
     resolved_bus,
     side_faults,
 )
+from ._guard import check_out, prepare_out
 from .format import format_summary
 
 
@@ -40,9 +41,13 @@ def cmd_plant(a: argparse.Namespace) -> int:
     faults = side_faults(a.fault, codec, "Plant")
     resolved = resolved_bus(a)
     out = Path(a.out) if a.out else default_out(scn.name)
+    overwrite = a.overwrite and not a.prepared_out
+    if not a.prepared_out:
+        check_out(out, overwrite)
     print(f"plant: {resolved.describe()}", file=sys.stderr, flush=True)
     bus = open_bus(resolved)
     try:
+        prepare_out(out, overwrite)
         node = PlantNode(
             bus,
             resolved,
@@ -64,4 +69,6 @@ def cmd_plant(a: argparse.Namespace) -> int:
     if not a.no_table:
         figures(out, a.no_plots)
         print(format_summary(summary, out))
+    if summary.get("aborted") == "interrupted":
+        return 130
     return 0 if summary.get("aborted") is None else 1

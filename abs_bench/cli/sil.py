@@ -9,6 +9,9 @@ merged into it once, when both have ended.
 from __future__ import annotations
 
 import argparse
+import contextlib
+import ctypes
+import dataclasses
 import os
 import signal
 import subprocess
@@ -18,7 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from .. import rundir
-from ..bus import ResolvedBus
+from ..bus import ResolvedBus, open_bus, private_bus
 from ..codec import Codec
 from ..errors import AbsBenchError
 from ..faults import FaultSpec
@@ -37,6 +40,7 @@ from ._common import (
     resolved_scenario_argv,
     split_faults,
 )
+from ._guard import check_out, prepare_out, received_signal
 from .format import format_summary
 
 
@@ -66,9 +70,7 @@ def _resolve(a: argparse.Namespace) -> _Plan:
     faults = split_faults(a.fault, Codec())
     bus = resolved_bus(a)
     out = Path(a.out) if a.out else default_out(scn.name, a.strategy)
-    out.mkdir(parents=True, exist_ok=True)
-    print(f"sil: {bus.describe()}", file=sys.stderr, flush=True)
-    print(f"sil: run folder {out}", file=sys.stderr, flush=True)
+    check_out(out, a.overwrite)
     return _Plan(scn, bus, faults, out)
 
 
@@ -101,6 +103,7 @@ def _plant_cmd(a: argparse.Namespace, p: _Plan) -> list[str]:
         a.mode,
         "--out",
         str(p.out),
+        "--prepared-out",
         "--wait-ecu",
         str(a.wait_ecu),
         "--no-table",
@@ -116,49 +119,152 @@ def _plant_cmd(a: argparse.Namespace, p: _Plan) -> list[str]:
     return cmd
 
 
-def _run_children(ecu_cmd: list[str], plant_cmd: list[str], out: Path) -> tuple[int, int]:
-    """Start the ECU, then the plant; wait for both. Their exit codes (plant, ECU)."""
+_PR_SET_PDEATHSIG = 1
+
+
+def _die_with_parent() -> None:
+    """In the child, before exec: SIGTERM when ``sil`` dies, even by SIGKILL (no orphans)."""
+    # not Linux: no prctl; the handlers in sil still forward every stop signal
+    with contextlib.suppress(OSError, AttributeError):
+        ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, int(signal.SIGTERM))
+
+
+@dataclass
+class _Outcome:
+    plant_rc: int
+    ecu_rc: int
+    interrupted: bool = False
+
+
+def _start(cmd: list[str], **kw: Any) -> subprocess.Popen[bytes]:
     env = dict(os.environ, PYTHONUNBUFFERED="1")
-    with open(out / rundir.ECU_LOG, "w", encoding="utf-8") as ecu_log:
-        ecu = subprocess.Popen(ecu_cmd, stdout=ecu_log, stderr=subprocess.STDOUT, env=env)
-        try:
-            plant = subprocess.Popen(plant_cmd, env=env)
-            try:
-                rc = plant.wait()
-            except KeyboardInterrupt:
-                plant.send_signal(signal.SIGINT)
-                rc = plant.wait()
-        finally:
-            _wait_or_stop(ecu)
-    return rc, ecu.returncode
+    return subprocess.Popen(cmd, env=env, preexec_fn=_die_with_parent, **kw)  # noqa: PLW1509
 
 
-def _wait_or_stop(proc: subprocess.Popen[bytes]) -> None:
-    """Give the ECU time to write its report, then terminate it, then kill it."""
+def _forward(procs: list[subprocess.Popen[bytes]], sig: int) -> None:
+    for proc in procs:
+        if proc.poll() is None:
+            proc.send_signal(sig)
+
+
+def _wait(proc: subprocess.Popen[bytes], timeout: float | None) -> int | None:
     try:
-        proc.wait(timeout=10.0)
+        return proc.wait(timeout=timeout)
     except subprocess.TimeoutExpired:
-        proc.terminate()
+        return None
+
+
+def _finish(proc: subprocess.Popen[bytes], grace_s: float) -> int:
+    """Wait up to ``grace_s``, then SIGTERM and 5 s, then SIGKILL: never leave it running."""
+    for sig in (signal.SIGTERM, signal.SIGKILL):
+        rc = _wait(proc, grace_s)
+        if rc is not None:
+            return rc
+        proc.send_signal(sig)
+        grace_s = 5.0
+    return proc.wait()
+
+
+def _run_children(ecu_cmd: list[str], plant_cmd: list[str], out: Path) -> _Outcome:
+    """Start the ECU, then the plant; wait for both, passing a stop signal on to both.
+
+    A stop signal (Ctrl-C, SIGTERM, SIGHUP: KeyboardInterrupt here) is forwarded, and both
+    children still get the time to finish their files: the plant writes its summary marked
+    ``interrupted``, the ECU its report.
+    """
+    interrupted = False
+    with open(out / rundir.ECU_LOG, "w", encoding="utf-8") as ecu_log:
+        ecu = _start(ecu_cmd, stdout=ecu_log, stderr=subprocess.STDOUT)
+        procs = [ecu]
         try:
-            proc.wait(timeout=5.0)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
+            procs.insert(0, _start(plant_cmd))
+            try:
+                plant_rc = procs[0].wait()
+            except KeyboardInterrupt:
+                interrupted = True
+                _forward(procs, received_signal())
+                plant_rc = _finish(procs[0], 30.0)
+            try:
+                ecu_rc = _finish(ecu, 10.0)
+            except KeyboardInterrupt:
+                interrupted = True
+                _forward([ecu], received_signal())
+                ecu_rc = _finish(ecu, 10.0)
+        except BaseException:
+            for proc in procs:  # sil itself failed: stop the children, never orphan them
+                if proc.poll() is None:
+                    proc.kill()
+                    proc.wait()
+            raise
+    return _Outcome(plant_rc, ecu_rc, interrupted)
+
+
+def last_error_line(log: Path) -> str:
+    """The line of ``log`` that says why a process failed: its last ``error:`` line, else
+    its last line (a traceback's exception)."""
+    try:
+        lines = [ln.strip() for ln in log.read_text(encoding="utf-8").splitlines() if ln.strip()]
+    except OSError:
+        return f"(no {log.name})"
+    for ln in reversed(lines):
+        if ln.startswith("error:"):
+            return ln.removeprefix("error:").strip()
+    return lines[-1] if lines else f"({log.name} is empty)"
+
+
+def _open_once(bus: ResolvedBus) -> None:
+    """Open and close the bus here, so an unusable bus fails before any process starts."""
+    open_bus(bus).shutdown()
 
 
 def cmd_sil(a: argparse.Namespace) -> int:
     p = _resolve(a)
-    (p.out / rundir.ECU_REPORT_JSON).unlink(missing_ok=True)
+    bus, reservation = private_bus(p.bus)
+    try:
+        p = dataclasses.replace(p, bus=bus)
+        _open_once(p.bus)
+        return _run(a, p)
+    finally:
+        if reservation is not None:
+            reservation.close()
+
+
+def _run(a: argparse.Namespace, p: _Plan) -> int:
+    """The run itself, on the bus ``p`` describes (its port reserved by the caller)."""
+    print(f"sil: {p.bus.describe()}", file=sys.stderr, flush=True)
+    prepare_out(p.out, a.overwrite)
+    print(f"sil: run folder {p.out}", file=sys.stderr, flush=True)
     kill_at = next((s.at_s for s in p.faults["ECU"] if s.kind == "kill-ecu"), None)
     if kill_at is not None:
         print(f"sil: fault injection will kill the ECU process at t = {kill_at} s", file=sys.stderr)
-    rc, ecu_rc = _run_children(_ecu_cmd(a, p), _plant_cmd(a, p), p.out)
+    res = _run_children(_ecu_cmd(a, p), _plant_cmd(a, p), p.out)
+    ecu_failed = res.ecu_rc != 0 and not (kill_at is not None and res.ecu_rc == -signal.SIGKILL)
+    ecu_error = (
+        f"the ECU process failed (exit {res.ecu_rc}): "
+        f"{last_error_line(p.out / rundir.ECU_LOG)} (see {p.out / rundir.ECU_LOG})"
+    )
     if not (p.out / rundir.SUMMARY_JSON).exists():
-        raise AbsBenchError(f"the plant process failed (exit {rc}); see the messages above")
+        if res.interrupted:
+            print(f"sil: interrupted before the plant wrote {rundir.SUMMARY_JSON}", file=sys.stderr)
+            return 130
+        raise AbsBenchError(
+            ecu_error
+            if ecu_failed
+            else f"the plant process failed (exit {res.plant_rc}); see the messages above"
+        )
     summary = rundir.merge_ecu_report(
-        rundir.read_summary(p.out), rundir.read_ecu_report(p.out), ecu_rc
+        rundir.read_summary(p.out), rundir.read_ecu_report(p.out), res.ecu_rc
     )
     rundir.write_summary(p.out, summary)
-    figures(p.out, a.no_plots)
+    try:
+        figures(p.out, a.no_plots)
+    except KeyboardInterrupt:  # a second signal while drawing: the numbers are already safe
+        print("sil: figures skipped (interrupted)", file=sys.stderr)
     print(format_summary(summary, p.out))
-    return rc
+    if res.interrupted:
+        print("sil: interrupted; the run folder is complete up to the stop", file=sys.stderr)
+        return 130
+    if ecu_failed:
+        print(f"error: {ecu_error}", file=sys.stderr)
+        return res.plant_rc or 1
+    return res.plant_rc

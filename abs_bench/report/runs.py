@@ -50,7 +50,7 @@ METRICS = (
     Metric("peak_slip", "peak slip [-]", ".3f"),
 )
 # loop health, copied to results.csv so a reader can see a number came from a clean run
-LOOP_KEYS = ("cycles", "late_commands", "missing_commands", "fallback_cycles")
+LOOP_KEYS = ("cycles", "deadline_misses", "late", "missing", "fallback_cycles")
 VERSIONED = ("abs-bench", "python-can", "cantools", "numpy", "filterpy", "matplotlib")
 RUN_TIMEOUT_S = 600.0
 

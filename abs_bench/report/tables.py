@@ -163,14 +163,14 @@ def header_lines(meta: ReportMeta) -> list[str]:
 
 
 def loop_health(results: Sequence[RunResult]) -> str:
-    """Late/missing commands and driver-fallback cycles summed over the runs."""
+    """Deadline misses (late + missing commands) and driver-fallback cycles over the runs."""
     ok = [r.summary for r in results if r.summary is not None and r.ok]
     if not ok:
         return ""
     tot = {k: sum(int(s.get(k) or 0) for s in ok) for k in LOOP_KEYS}
     return (
-        f"{len(ok)} run{'s' * (len(ok) != 1)}, {tot['cycles']} cycles, late/missing commands "
-        f"{tot['late_commands']}/{tot['missing_commands']}, "
+        f"{len(ok)} run{'s' * (len(ok) != 1)}, {tot['cycles']} cycles, deadline misses "
+        f"{tot['deadline_misses']} (late {tot['late']}, missing {tot['missing']}), "
         f"driver-fallback cycles {tot['fallback_cycles']}"
     )
 
