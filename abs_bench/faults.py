@@ -78,22 +78,17 @@ def parse(text: str, codec: Codec | None = None) -> FaultSpec:
         if k not in _KEYS:
             raise ConfigError(f"--fault {text!r}: unknown key {k!r} ({', '.join(sorted(_KEYS))})")
         kv[k] = v
-    try:
-        spec = FaultSpec(
-            kind=kind,
-            message=message,
-            at_s=float(kv.get("at", 0.0)),
-            share=float(kv["share"]) if "share" in kv else None,
-            burst=int(kv["burst"]) if "burst" in kv else None,
-            delay_s=float(kv.get("ms", 0.0)) / 1000.0,
-            count=int(kv["count"]) if "count" in kv else None,
-            seed=int(kv.get("seed", 0)),
-            text=text,
-        )
-    except ValueError as e:
-        raise ConfigError(f"--fault {text!r}: {e}") from e
-    if spec.share is not None and not 0.0 <= spec.share <= 1.0:
-        raise ConfigError(f"--fault {text!r}: share must be in [0, 1]")
+    spec = FaultSpec(
+        kind=kind,
+        message=message,
+        at_s=_num(text, kv, "at", 0.0, 0.0),
+        share=_num(text, kv, "share", None, 0.0, 1.0),
+        burst=_int(text, kv, "burst", 1),
+        delay_s=(_num(text, kv, "ms", 0.0, 0.0) or 0.0) / 1000.0,
+        count=_int(text, kv, "count", 1),
+        seed=_int(text, kv, "seed", 0) or 0,
+        text=text,
+    )
     if kind == "delay" and spec.delay_s <= 0:
         raise ConfigError(f"--fault {text!r}: delay needs ms > 0")
     if kind == "drop" and spec.share is None and spec.burst is None:
@@ -101,6 +96,35 @@ def parse(text: str, codec: Codec | None = None) -> FaultSpec:
     if kind == "kill-ecu" and "at" not in kv:
         raise ConfigError(f"--fault {text!r}: kill-ecu needs at=T")
     return spec
+
+
+def _num(
+    text: str, kv: dict[str, str], key: str, default: Any, lo: float, hi: float = math.inf
+) -> Any:
+    """``kv[key]`` as a finite float in [lo, hi], or ``default`` when not given."""
+    if key not in kv:
+        return default
+    try:
+        v = float(kv[key])
+    except ValueError:
+        v = math.nan
+    if not (math.isfinite(v) and lo <= v <= hi):
+        allowed = f"a finite number >= {lo:g}" + (f" and <= {hi:g}" if math.isfinite(hi) else "")
+        raise ConfigError(f"--fault {text!r}: {key}={kv[key]} is not allowed: {allowed}")
+    return v
+
+
+def _int(text: str, kv: dict[str, str], key: str, lo: int) -> int | None:
+    """``kv[key]`` as an integer >= lo, or None when not given."""
+    if key not in kv:
+        return None
+    try:
+        v = int(kv[key])
+    except ValueError:
+        v = lo - 1
+    if v < lo:
+        raise ConfigError(f"--fault {text!r}: {key}={kv[key]} is not allowed: an integer >= {lo}")
+    return v
 
 
 @dataclass

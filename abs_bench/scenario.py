@@ -45,7 +45,7 @@ class Scenario:
     def __post_init__(self) -> None:
         def rng(key: str, v: float, lo: float, hi: float) -> None:
             if not (isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)):
-                raise ConfigError(f"scenario {self.name}: {key} must be a number, got {v!r}")
+                raise ConfigError(f"scenario {self.name}: {key} must be a finite number, got {v!r}")
             if not lo <= v <= hi:
                 raise ConfigError(f"scenario {self.name}: {key} = {v} is outside [{lo}, {hi}]")
 
@@ -124,6 +124,13 @@ def _reject_unknown(where: str, got: dict[str, Any], allowed: set[str], src: str
         )
 
 
+def _number(src: str, key: str, v: Any) -> float:
+    """A finite number; TOML's booleans are not (``float(true)`` would silently be 1.0)."""
+    if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+        raise ConfigError(f"{src}: {key} must be a finite number, got {v!r}")
+    return float(v)
+
+
 def from_dict(data: dict[str, Any], src: str = "scenario") -> Scenario:
     """Build a Scenario from parsed TOML, rejecting unknown keys."""
     _reject_unknown("", data, _TOP_KEYS, src)
@@ -146,7 +153,12 @@ def from_dict(data: dict[str, Any], src: str = "scenario") -> Scenario:
         _reject_unknown(f"plant.theta_steps[{i}].", st, {"t_s", "theta"}, src)
         if "t_s" not in st or "theta" not in st:
             raise ConfigError(f"{src}: plant.theta_steps[{i}] needs both t_s and theta")
-        steps.append(ThetaStep(float(st["t_s"]), float(st["theta"])))
+        where = f"plant.theta_steps[{i}]"
+        steps.append(
+            ThetaStep(
+                _number(src, f"{where}.t_s", st["t_s"]), _number(src, f"{where}.theta", st["theta"])
+            )
+        )
     accel_model = sensors.get("accel_model", "kinematic")
     if accel_model not in _ACCEL_MODELS:
         raise ConfigError(
@@ -164,8 +176,9 @@ def from_dict(data: dict[str, Any], src: str = "scenario") -> Scenario:
         if k in sensors:
             kwargs[k] = sensors[k]
     kwargs["accel_specific_force"] = _ACCEL_MODELS[accel_model]
-    if "name" in kwargs and not isinstance(kwargs["name"], str):
-        raise ConfigError(f"{src}: name must be a string")
+    for k in ("name", "description"):
+        if k in kwargs and not isinstance(kwargs[k], str):
+            raise ConfigError(f"{src}: {k} must be a string, got {kwargs[k]!r}")
     return Scenario(**kwargs)
 
 

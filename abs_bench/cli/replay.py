@@ -32,6 +32,7 @@ from ..replay import (
 from ..trace import TraceReader
 from ._common import add_bus_args, bus_config
 from ._common import default_out as _run_default_out
+from ._guard import add_overwrite_arg, check_out, float_arg, prepare_out
 from .format import format_report
 
 
@@ -63,6 +64,7 @@ def add_subparser(subparsers: Any) -> None:
     p.add_argument(
         "--out", help="folder for the report and CSVs (default: a new folder under runs/)"
     )
+    add_overwrite_arg(p)
     p.add_argument(
         "--tolerance",
         action="append",
@@ -79,7 +81,7 @@ def add_subparser(subparsers: Any) -> None:
     )
     p.add_argument(
         "--timeout-factor",
-        type=float,
+        type=float_arg(0.0),
         default=3.0,
         help="the ECU's receive timeout factor; use the recording's (default 3)",
     )
@@ -107,13 +109,13 @@ def _add_onto_bus_args(p: argparse.ArgumentParser) -> None:
     )
     g.add_argument(
         "--linger",
-        type=float,
+        type=float_arg(0.0, strict=False),
         default=0.5,
         help="seconds to keep recording after the last frame (default 0.5)",
     )
     g.add_argument(
         "--skip",
-        type=float,
+        type=float_arg(0.0),
         default=60.0,
         help="shorten gaps longer than this many seconds (default 60)",
     )
@@ -132,10 +134,13 @@ def cmd_replay(a: argparse.Namespace) -> int:
     trace = Path(a.trace)
     tol = Tolerance.parse(a.tolerance, codec)
     out = Path(a.out) if a.out else _default_out(trace)
+    check_out(out, a.overwrite)  # before the replay, which can take minutes
     dt = codec.spec(dbc.WHEEL_SPEED).cycle_s
     if not a.onto_bus:
         if a.map:
             raise ConfigError("--map needs --onto-bus")
+        if a.bus_option or a.interface or a.channel or a.bitrate:
+            raise ConfigError("bus options (--interface, --channel, ...) need --onto-bus")
         res = replay(
             trace,
             session_factory=ecu_session_factory(a.timeout_factor),
@@ -144,6 +149,7 @@ def cmd_replay(a: argparse.Namespace) -> int:
             timeout_factor=a.timeout_factor,
             codec=codec,
         )
+        prepare_out(out, a.overwrite)
         write_outputs(out, res.report, res.recorded, res.replayed, codec, dt, format_report)
         print(format_report(res.report))
         return EXIT_DIVERGED if res.diverged else 0
@@ -195,6 +201,7 @@ def _cmd_onto_bus(
                     open_bus(resolved), label, f"{resolved.interface} {resolved.channel}"
                 )
             targets[trace_if] = opened[key]
+        prepare_out(out, a.overwrite)
         return play_onto_bus(
             trace, targets, out, linger_s=a.linger, skip_s=a.skip, tolerance=tol, codec=codec
         )

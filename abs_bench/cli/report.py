@@ -18,6 +18,7 @@ from .. import report as rep
 from ..bus import BusConfig, ResolvedBus, resolve
 from ..protocol import MODES, STRATEGIES
 from ._common import add_bus_args, bus_config
+from ._guard import add_overwrite_arg, check_out, float_arg, int_arg, prepare_out
 
 
 def add_subparser(subparsers: Any) -> argparse.ArgumentParser:
@@ -43,11 +44,12 @@ def add_subparser(subparsers: Any) -> argparse.ArgumentParser:
     )
     sp.add_argument("--mode", choices=MODES, default="lockstep", help="default lockstep")
     sp.add_argument("--out", help="report folder (default: runs/report-<stamp>)")
-    sp.add_argument("--seed", type=int, help="override every scenario's noise seed")
+    add_overwrite_arg(sp)
+    sp.add_argument("--seed", type=int_arg(0), help="override every scenario's noise seed")
     sp.add_argument("--no-plots", action="store_true", help="numbers only, no figures")
     sp.add_argument(
         "--run-timeout",
-        type=float,
+        type=float_arg(0.0),
         default=rep.RUN_TIMEOUT_S,
         help=f"seconds one run may take before it is stopped ({rep.RUN_TIMEOUT_S:.0f})",
     )
@@ -130,7 +132,8 @@ def cmd_report(a: argparse.Namespace) -> int:
     resolved = resolve(cfg)  # fail early on a bad bus, and say which one it is
     stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
     out = Path(a.out) if a.out else Path("runs") / f"report-{stamp}"
-    out.mkdir(parents=True, exist_ok=True)
+    check_out(out, a.overwrite)
+    prepare_out(out, a.overwrite)
     port_note = _announce(a, cfg, resolved, scenarios, strategies, out)
     n = len(scenarios) * len(strategies)
     t0 = time.monotonic()

@@ -133,49 +133,63 @@ def _stop_group(proc: subprocess.Popen[bytes], sig: int) -> None:
 
 
 def _run_one(r: RunResult, argv: list[str], timeout_s: float) -> None:
-    """Run one ``sil`` child; its output goes to ``sil.log`` next to the run's files."""
-    r.run_dir.mkdir(parents=True, exist_ok=True)
-    for stale in ("summary.json", "truth.csv"):
-        (r.run_dir / stale).unlink(missing_ok=True)
+    """Run one ``sil`` child; its output ends up in ``sil.log`` among the run's files.
+
+    The log is written beside the run folder while ``sil`` runs (``sil`` refuses a folder
+    that already holds files) and moved into it afterwards. A stop signal here (Ctrl-C,
+    SIGTERM, SIGHUP: KeyboardInterrupt) is passed on to the run's process group, which then
+    finishes its run folder.
+    """
+    r.run_dir.parent.mkdir(parents=True, exist_ok=True)
+    log_path = r.run_dir.parent / f"{r.run_dir.name}.sil.log"
     t0 = time.monotonic()
-    with open(r.run_dir / "sil.log", "wb") as log_f:
-        log_f.write(("$ " + shlex.join(argv) + "\n").encode())
-        log_f.flush()
-        proc = subprocess.Popen(
-            argv,
-            stdout=log_f,
-            stderr=subprocess.STDOUT,
-            start_new_session=True,
-            env=dict(os.environ, PYTHONUNBUFFERED="1"),
-        )
-        try:
-            rc = proc.wait(timeout=timeout_s)
-        except subprocess.TimeoutExpired:
-            _stop_group(proc, signal.SIGINT)
+    try:
+        with open(log_path, "wb") as log_f:
+            log_f.write(("$ " + shlex.join(argv) + "\n").encode())
+            log_f.flush()
+            proc = subprocess.Popen(
+                argv,
+                stdout=log_f,
+                stderr=subprocess.STDOUT,
+                start_new_session=True,
+                env=dict(os.environ, PYTHONUNBUFFERED="1"),
+            )
             try:
-                proc.wait(timeout=10.0)
+                rc = proc.wait(timeout=timeout_s)
             except subprocess.TimeoutExpired:
-                _stop_group(proc, signal.SIGKILL)
-                proc.wait()
-            r.error = f"timed out after {timeout_s:.0f} s"
-            rc = None
-        except KeyboardInterrupt:
-            _stop_group(proc, signal.SIGINT)
-            proc.wait()
-            raise
+                _stop(proc)
+                r.error = f"timed out after {timeout_s:.0f} s"
+                rc = None
+            except KeyboardInterrupt:
+                _stop(proc)
+                raise
+    finally:
+        if r.run_dir.is_dir():
+            os.replace(log_path, r.run_dir / "sil.log")
     r.wall_s = time.monotonic() - t0
     path = r.run_dir / "summary.json"
     if path.exists():
         r.summary = json.loads(path.read_text(encoding="utf-8"))
+    log_name = r.run_dir / "sil.log" if r.run_dir.is_dir() else log_path
     if r.error is None:
         if r.summary is None:
-            r.error = f"sil exited with {rc} and wrote no summary.json (see {r.run_dir}/sil.log)"
+            r.error = f"sil exited with {rc} and wrote no summary.json (see {log_name})"
         elif r.summary.get("aborted"):
             r.error = f"aborted: {r.summary['aborted']}"
         elif r.summary.get("strategy") != r.strategy:
             r.error = f"an ECU with strategy {r.summary.get('strategy')} answered"
         elif rc != 0:
-            r.error = f"sil exited with {rc} (see {r.run_dir}/sil.log)"
+            r.error = f"sil exited with {rc} (see {log_name})"
+
+
+def _stop(proc: subprocess.Popen[bytes]) -> None:
+    """SIGINT to the run's group (sil passes it on and finishes the folder), then SIGKILL."""
+    _stop_group(proc, signal.SIGINT)
+    try:
+        proc.wait(timeout=60.0)
+    except subprocess.TimeoutExpired:
+        _stop_group(proc, signal.SIGKILL)
+        proc.wait()
 
 
 def fmt_wall(s: float) -> str:
