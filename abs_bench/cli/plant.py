@@ -70,5 +70,6 @@ def cmd_plant(a: argparse.Namespace) -> int:
         figures(out, a.no_plots)
         print(format_summary(summary, out))
     if summary.get("aborted") == "interrupted":
+        print(f"plant: interrupted; {out} is complete up to the stop", file=sys.stderr)
         return 130
     return 0 if summary.get("aborted") is None else 1
