@@ -109,8 +109,10 @@ def _num(
     except ValueError:
         v = math.nan
     if not (math.isfinite(v) and lo <= v <= hi):
-        allowed = f"a finite number >= {lo:g}" + (f" and <= {hi:g}" if math.isfinite(hi) else "")
-        raise ConfigError(f"--fault {text!r}: {key}={kv[key]} is not allowed: {allowed}")
+        bound = f"in [{lo:g}, {hi:g}]" if math.isfinite(hi) else f">= {lo:g}"
+        raise ConfigError(
+            f"--fault {text!r}: {key}={kv[key]} is not allowed: a finite number {bound}"
+        )
     return v
 
 

@@ -64,7 +64,14 @@ def test_every_key_is_optional(tmp_path):
         ("[plant]\ntheta = 40", "plant.theta = 40 is outside"),
         ("[plant]\nv0_mps = -3", "plant.v0_mps"),
         ("[sensors]\nseed = -1", "seed"),
-        ("[sensors]\nomega_noise_std = 'high'", "must be a number"),
+        ("[sensors]\nomega_noise_std = 'high'", "must be a finite number"),
+        ("duration_s = true", "duration_s must be a finite number, got True"),
+        ("[plant]\nsigma0 = nan", "plant.sigma0 must be a finite number"),
+        ("[[plant.theta_steps]]\nt_s = true\ntheta = 2", r"theta_steps\[0\].t_s .* got True"),
+        ("[[plant.theta_steps]]\nt_s = 'abc'\ntheta = 2", r"theta_steps\[0\].t_s .* 'abc'"),
+        ("[[plant.theta_steps]]\nt_s = [1]\ntheta = 2", r"theta_steps\[0\].t_s .* \[1\]"),
+        ("[[plant.theta_steps]]\nt_s = 1\ntheta = inf", r"theta_steps\[0\].theta"),
+        ("description = 3", "description must be a string"),
         ("[[plant.theta_steps]]\nt_s = 1.0", "needs both t_s and theta"),
         (
             "[[plant.theta_steps]]\nt_s = 2.0\ntheta = 4\n[[plant.theta_steps]]\nt_s = 1.0\n"
