@@ -13,6 +13,7 @@ from __future__ import annotations
 import errno
 import importlib
 import inspect
+import json
 import logging
 import math
 import os
@@ -163,20 +164,39 @@ def _bitrate(value: Any, where: str) -> int:
     return int(value)
 
 
-def _check_env_bitrate(context: str | None) -> None:
-    """``CAN_BITRATE`` (and the context's) are read by python-can with ``int()``: check first."""
-    for name in ("CAN_BITRATE", f"CAN_BITRATE_{context.upper()}" if context else ""):
-        raw = os.environ.get(name) if name else None
+def _check_config_sources(context: str | None) -> None:
+    """Bit rate and port in ``CAN_*`` variables and config files, checked before python-can
+    reads them (it raises bare ValueErrors that name neither the source nor the value)."""
+    suffix = f"_{context.upper()}" if context else ""
+    for name in dict.fromkeys(("CAN_BITRATE", f"CAN_BITRATE{suffix}")):
+        raw = os.environ.get(name)
         if raw is not None:
             _bitrate(raw, f"environment variable {name}")
+    for name in dict.fromkeys(("CAN_CONFIG", f"CAN_CONFIG{suffix}")):
+        raw = os.environ.get(name)
+        if raw is None:
+            continue
+        try:
+            env_cfg = json.loads(raw)
+        except ValueError as e:
+            raise ConfigError(f"environment variable {name}: not a JSON object: {e}") from e
+        if not isinstance(env_cfg, dict):
+            raise ConfigError(f"environment variable {name}: not a JSON object: {raw!r}")
+        if "bitrate" in env_cfg:
+            _bitrate(env_cfg["bitrate"], f"environment variable {name}: bitrate")
+        if "port" in env_cfg:
+            _port(env_cfg["port"], f"environment variable {name}: port")
     for path in _config_files():
         for section in dict.fromkeys((context or "default", "default")):
             try:
                 cfg = can.util.load_file_config(path, section)
             except Exception as e:  # noqa: BLE001 - configparser raises several types
                 raise ConfigError(f"python-can config file {path}: cannot be read: {e}") from e
+            where = f"python-can config file {path} [{section}]"
             if "bitrate" in cfg:
-                _bitrate(cfg["bitrate"], f"python-can config file {path} [{section}] bitrate")
+                _bitrate(cfg["bitrate"], f"{where} bitrate")
+            if "port" in cfg:
+                _port(can.util.cast_from_string(cfg["port"]), f"{where} port")
 
 
 def _port(value: Any, where: str) -> int:
@@ -227,7 +247,7 @@ def resolve(cfg: BusConfig) -> ResolvedBus:
         merged = dict(given)
         source = "command line, python-can config ignored"
     else:
-        _check_env_bitrate(cfg.context)
+        _check_config_sources(cfg.context)
         try:
             merged = _load_config(given, cfg.context)
         except can.CanInterfaceNotImplementedError as e:

@@ -23,6 +23,7 @@ TRACE = ROOT / "tests" / "files" / "high_mu_lockstep_candump.log"
 USAGE, CHECKED = 2, 1
 ERROR_LINE = re.compile(r"(^|: )error: ")
 
+CONF_99999, CONF_0 = '{"port": 99999}', '{"port": 0}'
 _STEP = "[plant]\ntheta = 1.0\n[[plant.theta_steps]]\ntheta = 2.0\n"
 SCENARIOS = {
     "ts_true.toml": _STEP + "t_s = true\n",
@@ -97,6 +98,21 @@ CASES = [
     _c("sil-env-bitrate", "sil", names="CAN_BITRATE", env={"CAN_BITRATE": "fast"}),
     _c("ecu-env-bitrate", "ecu", names="CAN_BITRATE", env={"CAN_BITRATE": "-5"}),
     _c("sil-conf-bitrate", "sil", names="can.conf", can_conf="[default]\nbitrate = fast\n"),
+    _c("sil-env-interface", "sil", names="nosuchbus", env={"CAN_INTERFACE": "nosuchbus"}),
+    _c("sil-env-config-json", "sil", names="CAN_CONFIG", env={"CAN_CONFIG": "{port"}),
+    _c(
+        "ecu-env-config-port",
+        "ecu",
+        names="CAN_CONFIG: port",
+        env={"CAN_CONFIG": '{"port": 99999}'},
+    ),
+    _c(
+        "sil-env-config-port-0",
+        "sil",
+        names="CAN_CONFIG: port 0",
+        env={"CAN_CONFIG": '{"port": 0}'},
+    ),
+    _c("sil-conf-port", "sil", names="[default] port 70000", can_conf="[default]\nport = 70000\n"),
     _c("report-conf-bitrate", "report", names="bitrate", can_conf="[default]\nbitrate = 0\n"),
     # faults
     _c("fault-at-neg", "sil", "--fault", "drop:ABS_WheelSpeed:at=-1,burst=1", names="at=-1"),

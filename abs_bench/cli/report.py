@@ -79,6 +79,8 @@ def _announce(
     port_note = ""
     if "port" in cfg.options:
         port_note = f"; a fresh port per run: {cfg.options['port']}..{cfg.options['port'] + n - 1}"
+    elif resolved.interface == "udp_multicast" and "port" not in resolved.kwargs:
+        port_note = "; each run on a free port of its own (named in its sil.log)"
     _say(f"report: {resolved.describe()}{port_note}")
     _say(
         f"report: {_plural(n, 'run')} ({_plural(len(scenarios), 'scenario')} x "

@@ -228,6 +228,11 @@ def run_all(
 
             try:
                 r.figures = write_figures(r.run_dir)
+            except KeyboardInterrupt:  # a stop signal while drawing: keep the run's numbers
+                r.figure_error = "figures skipped (interrupted)"
+                results.append(r)
+                print(" interrupted", file=stream, flush=True)
+                break
             except Exception as e:  # noqa: BLE001 - a figure must not cost the run's numbers
                 r.figure_error = f"figures failed: {type(e).__name__}: {e}"
         results.append(r)
