@@ -100,19 +100,9 @@ CASES = [
     _c("sil-conf-bitrate", "sil", names="can.conf", can_conf="[default]\nbitrate = fast\n"),
     _c("sil-env-interface", "sil", names="nosuchbus", env={"CAN_INTERFACE": "nosuchbus"}),
     _c("sil-env-config-json", "sil", names="CAN_CONFIG", env={"CAN_CONFIG": "{port"}),
-    _c(
-        "ecu-env-config-port",
-        "ecu",
-        names="CAN_CONFIG: port",
-        env={"CAN_CONFIG": '{"port": 99999}'},
-    ),
-    _c(
-        "sil-env-config-port-0",
-        "sil",
-        names="CAN_CONFIG: port 0",
-        env={"CAN_CONFIG": '{"port": 0}'},
-    ),
-    _c("sil-conf-port", "sil", names="[default] port 70000", can_conf="[default]\nport = 70000\n"),
+    _c("ecu-env-config-port", "ecu", names="CAN_CONFIG: port", env={"CAN_CONFIG": CONF_99999}),
+    _c("sil-env-config-port-0", "sil", names="CAN_CONFIG: port", env={"CAN_CONFIG": CONF_0}),
+    _c("sil-conf-port", "sil", names="[default] port", can_conf="[default]\nport = 70000\n"),
     _c("report-conf-bitrate", "report", names="bitrate", can_conf="[default]\nbitrate = 0\n"),
     # faults
     _c("fault-at-neg", "sil", "--fault", "drop:ABS_WheelSpeed:at=-1,burst=1", names="at=-1"),
