@@ -187,7 +187,7 @@ def test_exit_status_and_tolerance(run: Path, tmp_path: Path) -> None:
     assert fd["where"].endswith(f"edited.log:{line}")
     # 1 Nm allowed on the torque; counters, flags and states stay exact
     for tol in (["--tolerance", "BrakeCmd_Torque=1"], ["--tolerance", "1.5"]):
-        proc = run_cli("replay", str(trace), "--out", str(tmp_path / "b"), *tol)
+        proc = run_cli("replay", str(trace), "--out", str(tmp_path / "b"), "--overwrite", *tol)
         assert proc.returncode == 0, proc.stdout + proc.stderr
         assert "result: WITHIN TOLERANCE" in proc.stdout
     assert (
