@@ -52,6 +52,12 @@ def add_subparser(subparsers: Any) -> None:
     add_fault_args(sp)
     sp.add_argument("--strategy", choices=STRATEGIES, default="ukf", help="default ukf")
     add_bus_args(sp)
+    sp.add_argument(
+        "--observability",
+        action="store_true",
+        help="after the run, analyse where the observer can know v_x (observability.csv, "
+        "fig_observability.png, an entry in summary.json)",
+    )
     sp.set_defaults(func=cmd_sil)
 
 
@@ -258,7 +264,12 @@ def _run(a: argparse.Namespace, p: _Plan) -> int:
     rundir.write_summary(p.out, summary)
     try:
         figures(p.out, a.no_plots)
-    except KeyboardInterrupt:  # a second signal while drawing: the numbers are already safe
+        if a.observability:
+            from .. import observability as obs
+
+            obs.write_outputs(p.out, obs.analyse_run(p.out), plot=not a.no_plots)
+            summary = rundir.read_summary(p.out)
+    except KeyboardInterrupt:  # a stop signal while drawing: the numbers are already safe
         print("sil: figures skipped (interrupted)", file=sys.stderr)
     print(format_summary(summary, p.out))
     if res.interrupted:
