@@ -92,6 +92,7 @@ CASES = [
     _c("ecu-hop-limit", "ecu", "--bus-option", "hop_limit=300", names="hop_limit"),
     _c("report-port-word", "report", "--bus-option", "port=abc", names="--bus-option port"),
     _c("sil-interface", "sil", "--interface", "nosuchbus", names="nosuchbus"),
+    _c("sil-virtual", "sil", "--interface", "virtual", names="--interface virtual"),
     _c("sil-socketcan", "sil", "-i", "socketcan", "-c", "vcan0", names="scripts/vcan_vm.sh"),
     _c("ecu-socketcan", "ecu", "-i", "socketcan", "-c", "vcan0", names="scripts/vcan_vm.sh"),
     # environment variables and python-can's config file

@@ -23,7 +23,7 @@ from typing import Any
 from .. import rundir
 from ..bus import ResolvedBus, open_bus, private_bus
 from ..codec import Codec
-from ..errors import AbsBenchError
+from ..errors import AbsBenchError, ConfigError
 from ..faults import FaultSpec
 from ..protocol import STRATEGIES
 from ..scenario import Scenario
@@ -75,6 +75,11 @@ def _resolve(a: argparse.Namespace) -> _Plan:
     scn = load_scenario(a)  # fail early, before any process starts
     faults = split_faults(a.fault, Codec())
     bus = resolved_bus(a)
+    if bus.interface == "virtual":
+        raise ConfigError(
+            "--interface virtual: python-can's virtual bus joins buses of one process only, and "
+            "sil runs two; use udp_multicast (the default) or socketcan"
+        )
     out = Path(a.out) if a.out else default_out(scn.name, a.strategy)
     check_out(out, a.overwrite)
     return _Plan(scn, bus, faults, out)
