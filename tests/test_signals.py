@@ -161,6 +161,7 @@ def test_a_killed_sil_takes_its_children_with_it(tmp_path: Path):
     try:
         err = _Reader(sil)
         err.wait_for("ECU ready")
+        time.sleep(0.5)
         kids = _children(sil.pid)
         assert len(kids) == 2, kids
         os.kill(sil.pid, signal.SIGKILL)
@@ -174,3 +175,31 @@ def test_a_killed_sil_takes_its_children_with_it(tmp_path: Path):
             sil.kill()
             sil.wait()
     _complete(out)  # the plant got SIGTERM from the kernel and finished its folder
+
+
+def test_sigterm_to_report_stops_the_run_and_still_writes_the_report(tmp_path: Path):
+    out = tmp_path / "rep"
+    args = ["report", "--scenario", "low_mu", "--strategy", "ukf", "--strategy", "locked"]
+    rep = _popen([*args, "--mode", "realtime", "--no-plots", "--out", str(out)], tmp_path)
+    try:
+        _Reader(rep)
+        log = out / "runs" / "low_mu-ukf.sil.log"  # beside the run folder while sil runs
+        deadline = time.monotonic() + 120
+        while "ECU ready" not in (log.read_text() if log.exists() else ""):
+            assert time.monotonic() < deadline and rep.poll() is None, "the first run never began"
+            time.sleep(0.1)
+        time.sleep(0.5)
+        kids = _children(rep.pid)
+        assert len(kids) == 3, kids  # sil, its plant and its ECU
+        rep.send_signal(signal.SIGTERM)
+        assert _wait(rep) == 130
+    finally:
+        if rep.poll() is None:
+            rep.kill()
+            rep.wait()
+    assert not [k for k in kids if _alive(k)], "orphans left running"
+    _complete(out / "runs" / "low_mu-ukf")
+    assert "ECU ready" in (out / "runs" / "low_mu-ukf" / "sil.log").read_text()
+    assert not (out / "runs" / "low_mu-locked").exists()  # the second run never started
+    assert (out / "results.csv").exists()
+    assert "INTERRUPTED after 0 of 2 runs" in (out / "report.md").read_text()
