@@ -30,11 +30,13 @@ from ..scenario import Scenario
 from ._common import (
     add_bus_args,
     add_fault_args,
+    add_realtime_args,
     add_scenario_args,
     default_out,
     fault_argv,
     figures,
     load_scenario,
+    realtime_pair,
     resolved_bus,
     resolved_bus_argv,
     resolved_scenario_argv,
@@ -51,6 +53,7 @@ def add_subparser(subparsers: Any) -> None:
     add_scenario_args(sp)
     add_fault_args(sp)
     sp.add_argument("--strategy", choices=STRATEGIES, default="ukf", help="default ukf")
+    add_realtime_args(sp, pair=True)
     add_bus_args(sp)
     sp.add_argument(
         "--observability",
@@ -69,11 +72,13 @@ class _Plan:
     bus: ResolvedBus
     faults: dict[str, list[FaultSpec]]
     out: Path
+    sched: tuple[list[str], list[str]] = ([], [])  # plant's, ECU's scheduling arguments
 
 
 def _resolve(a: argparse.Namespace) -> _Plan:
     scn = load_scenario(a)  # fail early, before any process starts
     faults = split_faults(a.fault, Codec())
+    sched = realtime_pair(a)
     bus = resolved_bus(a)
     if bus.interface == "virtual":
         raise ConfigError(
@@ -82,7 +87,7 @@ def _resolve(a: argparse.Namespace) -> _Plan:
         )
     out = Path(a.out) if a.out else default_out(scn.name, a.strategy)
     check_out(out, a.overwrite)
-    return _Plan(scn, bus, faults, out)
+    return _Plan(scn, bus, faults, out, sched)
 
 
 def _ecu_cmd(a: argparse.Namespace, p: _Plan) -> list[str]:
@@ -100,6 +105,7 @@ def _ecu_cmd(a: argparse.Namespace, p: _Plan) -> list[str]:
         "--timeout-factor",
         str(a.timeout_factor),
         *fault_argv(p.faults["ECU"]),
+        *p.sched[1],
     ]
 
 
@@ -122,6 +128,7 @@ def _plant_cmd(a: argparse.Namespace, p: _Plan) -> list[str]:
         "--timeout-factor",
         str(a.timeout_factor),
         *fault_argv(p.faults["Plant"]),
+        *p.sched[0],
     ]
     if a.quiet:
         cmd += ["--quiet"]
