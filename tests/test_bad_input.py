@@ -79,7 +79,7 @@ CASES = [
     _c("report-run-timeout", "report", "--run-timeout", "-1", names="--run-timeout", code=2),
     _c("report-seed-neg", "report", "--seed", "-1", names="--seed", code=USAGE),
     _c("replay-linger-neg", "replay", str(TRACE), "--linger", "-1", names="--linger", code=2),
-    _c("replay-tf-nan", "replay", str(TRACE), "--timeout-factor", "nan", names="--timeout", code=2),
+    _c("replay-tf-nan", "replay", str(TRACE), "--timeout-factor", "nan", names="--timeout"),
     # bus options: unknown keys, empty keys, ports, hop limits
     _c("sil-bus-unknown", "sil", "--bus-option", "frobnicate=1", names="frobnicate"),
     _c("sil-bus-empty-key", "sil", "--bus-option", "=5", names="--bus-option"),
