@@ -103,8 +103,10 @@ def _complete(out: Path) -> dict:
     return s
 
 
-# realtime on ice: the stop takes several seconds, time enough to interrupt it
-RUN = ["--mode", "realtime", "--scenario", "low_mu", "--quiet", "--no-plots"]
+# realtime on ice: the stop takes several seconds, time enough to interrupt it; the progress
+# lines (twice per simulated second) say when the manoeuvre is under way
+RUN = ["--mode", "realtime", "--scenario", "low_mu", "--no-plots"]
+UNDER_WAY = "plant: t= 0.50 s"
 
 
 def test_sigterm_to_plant_and_sighup_to_ecu_started_by_hand(tmp_path: Path, udp_port: int):
@@ -115,8 +117,7 @@ def test_sigterm_to_plant_and_sighup_to_ecu_started_by_hand(tmp_path: Path, udp_
     try:
         _Reader(ecu)
         plant_err = _Reader(plant)
-        plant_err.wait_for("ECU ready")
-        time.sleep(0.5)
+        plant_err.wait_for(UNDER_WAY)
         plant.send_signal(signal.SIGTERM)
         assert _wait(plant) == 130, plant_err.text()
         ecu.send_signal(signal.SIGHUP)
@@ -137,8 +138,7 @@ def test_sigterm_to_sil_is_passed_on_and_the_folder_completed(tmp_path: Path):
     sil = _popen(["sil", *RUN, "--out", str(out)], tmp_path)
     try:
         err = _Reader(sil)
-        err.wait_for("ECU ready")
-        time.sleep(0.5)
+        err.wait_for(UNDER_WAY)
         kids = _children(sil.pid)
         assert len(kids) == 2, kids  # the plant and the ECU
         sil.send_signal(signal.SIGTERM)
@@ -160,8 +160,7 @@ def test_a_killed_sil_takes_its_children_with_it(tmp_path: Path):
     sil = _popen(["sil", *RUN, "--out", str(out)], tmp_path)
     try:
         err = _Reader(sil)
-        err.wait_for("ECU ready")
-        time.sleep(0.5)
+        err.wait_for(UNDER_WAY)
         kids = _children(sil.pid)
         assert len(kids) == 2, kids
         os.kill(sil.pid, signal.SIGKILL)
@@ -183,12 +182,12 @@ def test_sigterm_to_report_stops_the_run_and_still_writes_the_report(tmp_path: P
     rep = _popen([*args, "--mode", "realtime", "--no-plots", "--out", str(out)], tmp_path)
     try:
         _Reader(rep)
-        log = out / "runs" / "low_mu-ukf.sil.log"  # beside the run folder while sil runs
+        # report runs sil --quiet: wait for truth rows instead (the header comes first)
+        truth = out / "runs" / "low_mu-ukf" / "truth.csv"
         deadline = time.monotonic() + 120
-        while "ECU ready" not in (log.read_text() if log.exists() else ""):
+        while len(truth.read_text().splitlines() if truth.exists() else []) < 2:
             assert time.monotonic() < deadline and rep.poll() is None, "the first run never began"
             time.sleep(0.1)
-        time.sleep(0.5)
         kids = _children(rep.pid)
         assert len(kids) == 3, kids  # sil, its plant and its ECU
         rep.send_signal(signal.SIGTERM)
