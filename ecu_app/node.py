@@ -210,10 +210,10 @@ class EcuNode:
 
 
 def install_signal_handlers(node: EcuNode) -> None:
-    """SIGTERM/SIGINT stop the serve loop cleanly so the bus is shut down."""
+    """SIGTERM, SIGINT and SIGHUP (a closed terminal) stop the serve loop cleanly."""
 
     def _handler(signum: int, frame: object) -> None:
         node.stop()
 
-    signal.signal(signal.SIGTERM, _handler)
-    signal.signal(signal.SIGINT, _handler)
+    for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):
+        signal.signal(sig, _handler)

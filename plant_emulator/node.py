@@ -145,7 +145,7 @@ class PlantNode:
     def wait_for_ecu(self) -> None:
         s = self.session
         self._say(
-            f"plant: waiting up to {self.opt.wait_ecu_s:.0f} s for an ECU "
+            f"plant: waiting up to {self.opt.wait_ecu_s:g} s for an ECU "
             f"(run {self.run_id}; start `abs-bench ecu` with the same bus options)"
         )
         t_end = self.clock() + self.opt.wait_ecu_s
@@ -153,7 +153,7 @@ class PlantNode:
             if self.clock() >= t_end:
                 self._send([s.bench_ctrl(BenchState.ABORTED)])
                 raise BusTimeoutError(
-                    f"no ECU answered within {self.opt.wait_ecu_s:.0f} s on "
+                    f"no ECU answered within {self.opt.wait_ecu_s:g} s on "
                     f"{self.resolved.interface} {self.resolved.channel}"
                 )
             self._send([s.bench_ctrl(BenchState.WAITING_FOR_ECU)])

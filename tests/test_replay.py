@@ -586,11 +586,9 @@ def test_onto_bus_maps_interfaces_like_canplayer(run: Path, tmp_path: Path, udp_
 
 
 @pytest.mark.slow
-def test_onto_bus_drives_a_live_ecu_to_the_recorded_answers(
-    run: Path, tmp_path: Path, udp_port: int
-) -> None:
-    """Recorded plant traffic on a bus, a real ECU process answering: bit-exact in lockstep."""
-    log = tmp_path / "ecu.log"
+def _onto_bus_once(
+    run: Path, out: Path, log: Path, udp_port: int
+) -> subprocess.CompletedProcess[str]:
     with open(log, "w") as f:
         ecu = subprocess.Popen(
             [abs_bench(), "ecu", "--max-runs", "1", *_bus(udp_port)],
@@ -603,21 +601,37 @@ def test_onto_bus_drives_a_live_ecu_to_the_recorded_answers(
             assert ecu.poll() is None and time.monotonic() < t_end, log.read_text()
             time.sleep(0.05)
         proc = run_cli(
-            "replay",
-            str(run / "trace.log"),
-            "--onto-bus",
-            "--out",
-            str(tmp_path / "rp"),
-            *_bus(udp_port),
+            "replay", str(run / "trace.log"), "--onto-bus", "--out", str(out), *_bus(udp_port)
         )
         assert ecu.wait(timeout=30) == 0, log.read_text()
     finally:
         if ecu.poll() is None:
             ecu.terminate()
             ecu.wait(timeout=10)
+    return proc
+
+
+def test_onto_bus_drives_a_live_ecu_to_the_recorded_answers(
+    run: Path, tmp_path: Path, udp_port: int
+) -> None:
+    """Recorded plant traffic on a bus, a real ECU process answering: bit-exact in lockstep.
+
+    Bit-exact needs every frame delivered: udp_multicast drops datagrams when a process stalls
+    long enough for its receive buffer to overflow (on a loaded host the replay's own send
+    timing then shows stalls of tens of ms). Such an attempt is repeated once, on a fresh
+    port, and the test says why; a difference without a stall fails at once.
+    """
+    for attempt in range(2):
+        out = tmp_path / f"rp{attempt}"
+        port = udp_port + 1 if attempt else udp_port
+        proc = _onto_bus_once(run, out, tmp_path / f"ecu{attempt}.log", port)
+        r = _report(out) if (out / "report.json").exists() else {}
+        stalled = (r.get("timing_error_us") or {}).get("p99_us") or 0.0
+        if proc.returncode == 0 or stalled < 5000.0 or attempt == 1:
+            break
+        print(f"onto-bus attempt {attempt}: the host stalled (send p99 {stalled:.0f} us); again")
     assert proc.returncode == 0, proc.stdout + proc.stderr
-    r = _report(tmp_path / "rp")
     _assert_identical(r["comparison"], _cycles(run))
     assert r["answers_by_message"][dbc.BRAKE_CMD] == _cycles(run)
-    answers = list(can.LogReader(str(tmp_path / "rp" / "answers.log")))
+    answers = list(can.LogReader(str(out / "answers.log")))
     assert len(answers) == r["answers_received"]

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import signal
 from pathlib import Path
 from typing import Any
 
@@ -57,7 +56,6 @@ def cmd_ecu(a: argparse.Namespace) -> int:
             policy=policy,
         )
         install_signal_handlers(node)
-        signal.signal(signal.SIGHUP, signal.getsignal(signal.SIGTERM))  # a closed terminal
         node.serve()
     finally:
         bus.shutdown()

@@ -16,6 +16,8 @@ from typing import Any
 from abs_bench import observability as obs
 from abs_bench.errors import DataError
 
+from ._guard import float_arg
+
 
 def add_subparser(subparsers: Any) -> argparse.ArgumentParser:
     """Register ``observability`` on the CLI's subparsers (one module per subcommand)."""
@@ -33,33 +35,33 @@ def add_subparser(subparsers: Any) -> argparse.ArgumentParser:
     sp.add_argument("run_dir", metavar="RUN_DIR", help="run folder with truth.csv")
     sp.add_argument(
         "--window-ms",
-        type=float,
+        type=float_arg(0.0),
         default=d.window_ms,
         help=f"window length in ms (default {d.window_ms:g})",
     )
     sp.add_argument(
         "--stride-ms",
-        type=float,
+        type=float_arg(0.0),
         default=d.stride_ms,
         help=f"one window every this many ms (default {d.stride_ms:g})",
     )
     sp.add_argument(
         "--tol",
-        type=float,
+        type=float_arg(0.0),
         default=d.tol,
         help="rank tolerance relative to the largest singular value of each window "
         f"(default {d.tol:g})",
     )
     sp.add_argument(
         "--noise-floor",
-        type=float,
+        type=float_arg(0.0),
         default=d.noise_floor,
         help="singular value (noise stds per nominal range) a direction needs to count "
         f"towards the noise rank (default {d.noise_floor:g})",
     )
     sp.add_argument(
         "--eq29-tol",
-        type=float,
+        type=float_arg(0.0, strict=False),
         default=d.eq29_tol_mps2,
         help="window RMS of the eq. 29 denominator -v_r' + zeta*v_r [m/s^2] below which a "
         f"window is marked near the singularity (default {d.eq29_tol_mps2:g})",
