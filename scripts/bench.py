@@ -292,7 +292,7 @@ def run_facts(s: dict[str, Any]) -> dict[str, Any]:
         "cycles": s["cycles"],
         "late": t["plant"]["late"],
         "missing": t["plant"]["missing"],
-        "late_missing_share": s["late_command_share"],
+        "late_missing_share": s["deadline_miss_share"],
         "failsafe_events": len(ecu.get("failsafe_events") or []),
         "fallback_events": len(t["plant"].get("fallback_events") or []),
         "verdict": s.get("realtime"),
@@ -373,7 +373,7 @@ def modes(scenarios: list[str], sched: list[str]) -> dict[str, Any]:
                 "lockstep_realtime_factor": lock.get("realtime_factor"),
                 "lockstep_wall_s": lock.get("wall_time_s"),
                 "realtime_verdict": rt.get("realtime"),
-                "realtime_late_missing_share": rt.get("late_command_share"),
+                "realtime_late_missing_share": rt.get("deadline_miss_share"),
             }
         )
     diffs = [abs(r["diff_pct"]) for r in rows if r["diff_pct"] is not None]

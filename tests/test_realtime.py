@@ -117,7 +117,7 @@ def test_the_table_never_shows_a_degraded_run_as_clean() -> None:
         "scenario": "x",
         "interface": "udp_multicast",
         "channel": "c",
-        "late_commands": 42,
+        "deadline_misses": 42,
     }
     assert "realtime: DEGRADED" in format_summary(full, Path("run"))
 
@@ -435,7 +435,7 @@ def test_short_realtime_sil_has_verdict_and_scheduling_record(
     v = s["realtime_verdict"]
     assert s["realtime"] == v["label"] in ("held", "DEGRADED") and v["applies"]
     assert v["held"] is (v["label"] == "held") and v["held"] is (v["reasons"] == [])
-    assert v["cycles"] == s["cycles"] and v["late"] + v["missing"] == s["late_commands"]
+    assert v["cycles"] == s["cycles"] and v["late"] + v["missing"] == s["deadline_misses"]
     assert v["ecu_report"] and v["failsafe_events"] == len(s["timing"]["ecu"]["failsafe_events"])
     assert f"realtime: {v['label']}" in proc.stdout
     cpus = realtime.allowed_cpus()

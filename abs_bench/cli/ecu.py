@@ -18,13 +18,16 @@ from ._common import (
     resolved_bus,
     side_faults,
 )
+from ._guard import int_arg, report_file_arg
 
 
 def add_subparser(subparsers: Any) -> None:
     sp = subparsers.add_parser("ecu", help="run the ECU application until stopped")
     sp.add_argument("--strategy", choices=STRATEGIES, default="ukf", help="default ukf")
-    sp.add_argument("--max-runs", type=int, help="exit after this many manoeuvres")
-    sp.add_argument("--report", help="write each run's ECU report (JSON) to this file")
+    sp.add_argument("--max-runs", type=int_arg(1), help="exit after this many manoeuvres")
+    sp.add_argument(
+        "--report", type=report_file_arg, help="write each run's ECU report (JSON) to this file"
+    )
     add_fault_args(sp)
     add_realtime_args(sp)
     add_bus_args(sp)

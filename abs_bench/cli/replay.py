@@ -37,6 +37,7 @@ from ..replay import (
 from ..trace import TraceReader
 from ._common import add_bus_args, bus_config
 from ._common import default_out as _run_default_out
+from ._guard import float_arg
 from .format import format_report
 
 
@@ -152,13 +153,13 @@ def _add_onto_bus_args(p: argparse.ArgumentParser) -> None:
     )
     g.add_argument(
         "--linger",
-        type=float,
+        type=float_arg(0.0, strict=False),
         default=0.5,
         help="seconds to keep recording after the last frame (default 0.5)",
     )
     g.add_argument(
         "--skip",
-        type=float,
+        type=float_arg(0.0),
         default=60.0,
         help="shorten gaps longer than this many seconds (default 60)",
     )
