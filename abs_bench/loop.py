@@ -270,9 +270,11 @@ class InProcessLoop:
         res.update(
             {
                 "cycles": cycles,
-                "late_commands": tm.late + tm.missing,
-                "missing_commands": tm.missing,
-                "late_command_share": (tm.late + tm.missing) / cycles if cycles else None,
+                # a deadline miss is a cycle whose command came late or not at all
+                "deadline_misses": tm.late + tm.missing,
+                "late": tm.late,
+                "missing": tm.missing,
+                "deadline_miss_share": (tm.late + tm.missing) / cycles if cycles else None,
                 "fallback_cycles": tm.fallback_cycles,
                 "wall_time_s": round(wall_s, 3),
                 "realtime_factor": (
@@ -294,6 +296,7 @@ class InProcessLoop:
                 },
                 "faults": {"plant": self.plant_faults.summary() if self.plant_faults else None},
                 "frames_received": self.frames_to_plant,
+                "foreign_own_id_frames": 0,
                 "error_frames": 0,
                 "decode_errors": s.decode_errors,
                 "started_at_unix": round(t_wall, 3),
@@ -305,6 +308,7 @@ class InProcessLoop:
             **self.ecu.report(),
             "faults": self.ecu_faults.summary() if self.ecu_faults else None,
         }
+        # merge_ecu_report also gives the real-time verdict, as PlantNode._summary + sil do
         return rundir.merge_ecu_report(res, ecu_rep, None)
 
 

@@ -29,8 +29,9 @@ METRICS = (
     "lock_fraction",
     "peak_slip",
     "cycles",
-    "late_commands",
-    "missing_commands",
+    "deadline_misses",
+    "late",
+    "missing",
     "fallback_cycles",
     "decode_errors",
 )
@@ -86,7 +87,7 @@ def test_mu_jump_oracle_with_sensor_drops_equals_sil(tmp_path: Path, udp_port: i
     opts = loop.LoopOptions(faults=tuple(faults), out_dir=tmp_path / "inproc")
     res = loop.run(scn, "oracle", opts)
     assert set(res.summary["faults"]["plant"]["frames_hit"].values()) == {1}
-    assert res.summary["late_commands"] >= len(faults)  # each loss cost its cycle's answer
+    assert res.summary["deadline_misses"] >= len(faults)  # each loss cost its cycle's answer
     assert res.summary["timing"]["ecu"]["coasted_cycles"] >= len(faults)
     _compare(tmp_path / "bus", tmp_path / "inproc")
 

@@ -218,8 +218,14 @@ def write_report(out: Path, spec: CampaignSpec, df: pd.DataFrame) -> dict[str, A
     if df.empty:
         (out / REPORT_MD).write_text(f"# Campaign {spec.name}\n\nNo runs.\n", encoding="utf-8")
         return {}
+    from .task import DIAGNOSTICS, METRICS
+
+    df = df.copy()
+    for c in (*METRICS, *DIAGNOSTICS, "plant.theta", "error"):
+        if c not in df:
+            df[c] = math.nan if c != "error" else None  # every run failed: no such column
     df = with_ratio(df)
-    errors = df[df["error"].notna()] if "error" in df else df.iloc[0:0]
+    errors = df[df["error"].notna()]
     ok = df.drop(errors.index)
     table = percentile_table(ok)
     worst = worst_runs(df)

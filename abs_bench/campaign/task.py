@@ -41,7 +41,7 @@ METRICS = (
     "lock_fraction",
     "peak_slip",
 )
-COUNTS = ("cycles", "late_commands", "missing_commands", "fallback_cycles")
+COUNTS = ("cycles", "deadline_misses", "late", "missing", "fallback_cycles")
 DIAGNOSTICS = ("vx_bias_mps", "slip_shortfall")
 """Why a run did what it did, from its truth rows (campaign columns, not in summary.json):
 ``vx_bias_mps`` the mean signed v_x estimate error and ``slip_shortfall`` the mean of
@@ -157,8 +157,7 @@ def _run_bus(task: dict[str, Any]) -> tuple[dict[str, Any], pd.DataFrame]:
     keep = _keep_dir(task)
     with tempfile.TemporaryDirectory(prefix="abs-campaign-") as tmp:
         out = keep if keep is not None else Path(tmp) / "run"
-        out.mkdir(parents=True, exist_ok=True)
-        scn_file = out / "scenario.toml"
+        scn_file = Path(tmp) / "scenario.toml"  # sil wants its --out to itself
         scn_file.write_text(to_toml(task["scenario"]), encoding="utf-8")
         port = int(task.get("port", BUS_PORT_BASE))
         cmd = [
@@ -172,6 +171,7 @@ def _run_bus(task: dict[str, Any]) -> tuple[dict[str, Any], pd.DataFrame]:
             task["strategy"],
             "--out",
             str(out),
+            "--overwrite",  # a rerun task (its worker died) finds its own folder begun
             "--interface",
             "udp_multicast",
             "--ignore-can-config",
@@ -189,6 +189,8 @@ def _run_bus(task: dict[str, Any]) -> tuple[dict[str, Any], pd.DataFrame]:
             tail = (proc.stderr or proc.stdout).strip().splitlines()[-3:]
             raise AbsBenchError(f"sil exited {proc.returncode}: {' | '.join(tail)}")
         truth = pd.read_csv(out / rundir.TRUTH_CSV)
+        if keep is not None:
+            shutil.copy(scn_file, out / "scenario.toml")
         return dict(json.loads(summary_path.read_text(encoding="utf-8"))), truth
 
 
