@@ -18,12 +18,12 @@ from collections.abc import Sequence
 
 from .. import __version__
 from ..errors import AbsBenchError
-from . import busload, ecu, observability, plant, replay, report, sil
+from . import busload, campaign, ecu, observability, plant, replay, report, sil
 from ._guard import install_signal_handlers
 
 log = logging.getLogger(__name__)
 
-SUBCOMMANDS = (plant, ecu, sil, busload, report, replay, observability)
+SUBCOMMANDS = (plant, ecu, sil, busload, report, replay, observability, campaign)
 
 
 def build_parser() -> argparse.ArgumentParser:
