@@ -87,13 +87,17 @@ class FilterpyObserver:
         self._f.x = np.array(x)
         self._f.P = np.diag(np.square(op.p0_std))
 
+    def update(self, y: tuple[float, float]) -> None:
+        """Measurement update on sigma points redrawn from the a-priori (eqs. 43-51)."""
+        self._f.sigmas_f = np.clip(
+            self._points.sigma_points(self._f.x, self._f.P), self._lo, self._hi
+        )
+        self._f.update(np.asarray(y))
+
     def step(self, M_b: float, y: tuple[float, float] | None) -> np.ndarray:
         self._f.predict(M_b=M_b)
         if y is not None:
-            self._f.sigmas_f = np.clip(
-                self._points.sigma_points(self._f.x, self._f.P), self._lo, self._hi
-            )
-            self._f.update(np.asarray(y))
+            self.update(y)
         return np.asarray(self._f.x)
 
     @property
