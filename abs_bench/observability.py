@@ -129,7 +129,7 @@ def analyse_run(
     """Observability along a run folder's ``truth.csv`` of the ECU's model.
 
     The run folder does not record the ECU's ObserverParams; the ECU runs the defaults
-    (``ecu_app.session.make_core``), and so does this unless ``observer`` says otherwise.
+    (``ecu_app.cycle.make_core``), and so does this unless ``observer`` says otherwise.
     """
     traj, scenario = load_trajectory(Path(run_dir))
     return analyse_trajectory(traj, model or ecu_model(observer), options, scenario)

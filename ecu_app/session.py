@@ -6,18 +6,9 @@ are in, or, when a frame of a newer cycle arrives first, with what it has (the o
 coasts). Its clock is the plant's cycle count in lockstep (so timeouts are deterministic) and
 the frames' receive timestamps in real time (the kernel's, on SocketCAN).
 
-Fail-safe: when wheel-speed or acceleration data times out (``timeout_factor`` x cycle, 3 by
-default) or its E2E state turns INVALID, the ECU leaves ABS control and passes the driver's
-demand through, as a brake system does when its ABS function is switched off, and says so in
-``BrakeCmd_Status`` (FailSafeTimeout / FailSafeInvalid). ABS control resumes only after the data
-has been valid for ``recover_cycles`` consecutive cycles (status Recovering meanwhile).
-
-The ECU never dies on data. When the observer cannot run (it diverged, the wheel is too slow to
-start it, the oracle has no truth yet, the core rejects its input), the ECU goes to the same
-driver-demand pass-through with ``BrakeCmd_Status`` ERROR (observer trouble) or
-FailSafeTimeout / FailSafeInvalid (missing or unusable data), records a fail-safe event with its
-reason, and keeps answering every cycle. The observer re-initialises from the next valid
-measurement of a rolling wheel (:func:`rolling_omega`), then recovers like the data does.
+Fail-safe (``ecu_app.failsafe``): on timed-out or INVALID data, or when the observer cannot run,
+the ECU passes the driver's demand through and says why in ``BrakeCmd_Status``; it never dies
+on data and keeps answering every cycle.
 Non-finite or absurd receive timestamps are replaced by the session's own clock and counted.
 
 An ECU serving a run is not taken over by another plant's announcement: while it runs, an
@@ -30,13 +21,12 @@ from __future__ import annotations
 import logging
 import math
 import time
-from dataclasses import dataclass, field
 from typing import Any
 
 import can
 
 from abs_bench import dbc
-from abs_bench.codec import Codec
+from abs_bench.codec import Codec, Decoded
 from abs_bench.errors import (
     AbsBenchError,
     BusError,
@@ -45,7 +35,6 @@ from abs_bench.errors import (
     FrameDecodeError,
     ObserverDivergedError,
 )
-from abs_bench.params import ObserverParams
 from abs_bench.protocol import (
     STRATEGIES,
     BenchState,
@@ -58,7 +47,9 @@ from abs_bench.protocol import (
 from abs_bench.supervision import DEFAULT_TIMEOUT_FACTOR, E2EState, Supervisor
 from abs_bench.timing import LatencyStats
 
-from .core import CycleInput, CycleOutput, EcuCore
+from .core import CycleInput, CycleOutput
+from .cycle import PendingCycle, encode_outputs, make_core, take_values
+from .failsafe import Blocked, FailSafe, observer_blocked, pass_through, rolling_omega
 
 log = logging.getLogger(__name__)
 
@@ -82,42 +73,6 @@ RX_KINDS = (
 )
 
 
-def rolling_omega(op: ObserverParams) -> float:
-    """Lowest measured wheel speed [rad/s] the observer may be (re)started from.
-
-    ``ConstrainedUKF.reset`` puts ``x = f*[omega, r*omega, ...]`` and ``P = P0`` (diagonal), so
-    the sigma points (eq. 35) reach ``f*omega - sqrt(N+beta)*p0_omega`` and
-    ``f*r*omega - sqrt(N+beta)*p0_vx``. Both must stay inside the box ``omega, v_x >= 0``
-    (eq. 37): a clipped point no longer matches P-, ``P- - K P_y K^T`` turns indefinite and the
-    filter dies within a few steps (it does below ~6.5-15 rad/s with sensor noise). With the
-    default tuning this is ``sqrt(6)*max(2.0, 3.0/0.3)/1.1 = 22.3 rad/s`` (v_x = 6.7 m/s); a
-    filter started above it survives braking to standstill.
-    """
-    spread = math.sqrt(len(op.p0_std) + op.beta)
-    return spread * max(op.p0_std[0], op.p0_std[1] / op.vehicle.r_m) / op.init_factor
-
-
-def quantisation_var(codec: Codec) -> tuple[float, float]:
-    """LSB^2/12 of the two measured signals, from the DBC scale (SPEC 2)."""
-    w = codec.spec(dbc.WHEEL_SPEED).msg.get_signal_by_name("WheelSpeed_Omega").scale
-    a = codec.spec(dbc.LONG_ACCEL).msg.get_signal_by_name("LongAccel_Ax").scale
-    return (float(w) ** 2 / 12.0, float(a) ** 2 / 12.0)
-
-
-def make_core(strategy: str, codec: Codec) -> EcuCore:
-    lsb = float(codec.spec(dbc.BRAKE_CMD).msg.get_signal_by_name("BrakeCmd_Torque").scale)
-    return EcuCore(strategy, quantisation_var=quantisation_var(codec), torque_lsb=lsb)
-
-
-@dataclass
-class _Pending:
-    counter: int
-    step: int
-    t_first: float
-    received: set[str] = field(default_factory=set)
-    values: dict[str, float] = field(default_factory=dict)
-
-
 class EcuSession:
     """One ECU, serving manoeuvre after manoeuvre; ``start()`` begins a fresh one."""
 
@@ -134,6 +89,7 @@ class EcuSession:
         self.strategy = strategy
         self.timeout_factor = timeout_factor
         self.recover_cycles = recover_cycles
+        self.failsafe = FailSafe(recover_cycles)
         self.core = make_core(strategy, codec)
         self.periods = Periods.from_db(codec.db)
         self.dt = self.periods.loop_s
@@ -159,12 +115,10 @@ class EcuSession:
         self.sup.reset()
         self.step = -1  # plant cycle of the newest sensor frame seen
         self.last_counter: int | None = None
-        self.pending: _Pending | None = None
+        self.pending: PendingCycle | None = None
         self.cmd_counter = 0
         self.est_counter = 0
-        self.mode = BrakeStatus.DRIVER_BRAKE  # or a FAILSAFE_* / RECOVERING state
-        self.good_run = 0
-        self.failsafe_events: list[dict[str, Any]] = []
+        self.failsafe.reset()
         self.compute = LatencyStats()
         self.cycles = 0
         self.coasted = 0
@@ -172,7 +126,7 @@ class EcuSession:
         self.clock = ManoeuvreClock(self.lockstep, self.dt)
         self.t_last = 0.0  # manoeuvre time of the last cycle run
         self.truth: tuple[float, float] | None = None
-        self._deferred: list[tuple[_Pending, float]] | None = None
+        self._deferred: list[tuple[PendingCycle, float]] | None = None
         self.observer_losses: dict[str, int] = {}  # observer restarts needed, by cause
         self.stamps_replaced = 0  # receive timestamps non-finite or absurd: ``now`` used
         self.times_replaced = 0  # ``now`` arguments non-finite or absurd: the last sane used
@@ -180,6 +134,15 @@ class EcuSession:
         self.foreign_run_ids: set[int] = set()
         self.t_seen = self.now  # ``now`` of the newest frame of this run
         self.last_out: CycleOutput | None = None
+
+    @property
+    def mode(self) -> BrakeStatus:
+        """DRIVER_BRAKE (ABS allowed), a FAILSAFE_* / ERROR state or RECOVERING."""
+        return self.failsafe.mode
+
+    @property
+    def failsafe_events(self) -> list[dict[str, Any]]:
+        return self.failsafe.events
 
     def start(self, run_id: int, lockstep: bool) -> None:
         self.lockstep = lockstep
@@ -269,14 +232,7 @@ class EcuSession:
         return now
 
     def _on_frame(self, frame: can.Message, now: float) -> list[can.Message]:
-        try:
-            d = self.codec.decode(frame)
-        except FrameDecodeError:
-            d = None
-        name = d.spec.name if d is not None else None
-        if name is None:
-            spec = self.codec.spec_for_id(frame.arbitration_id)
-            name = spec.name if spec is not None else None
+        d, name = self._decode(frame)
         rx = self.rx
         if name == dbc.BENCH_CTRL:
             if d is None:
@@ -295,22 +251,7 @@ class EcuSession:
         out: list[can.Message] = []
         # a corrupted frame's counter is not trusted; it is counted, not used
         counter = d.counter if d is not None and d.crc_ok is not False else None
-        known = False  # the frame belongs to the current, not yet run cycle
-        if counter is not None:
-            if self.last_counter is None:
-                self.step = 0 if self.step < 0 else self.step + 1
-                self.last_counter = counter
-                known = True
-            else:
-                delta = counter_step(counter, self.last_counter)
-                if 0 < delta <= 8:
-                    out += self._flush(ts)  # the rest of the previous cycle never came
-                    self.step += delta
-                    self.last_counter = counter
-                    known = True
-                elif delta == 0:
-                    # same cycle; a repeat after that cycle already ran is only counted
-                    known = self.pending is not None and self.pending.counter == counter
+        known = self._track_counter(counter, ts, out) if counter is not None else False
         if self.step < 0:
             rx["before_first_counter"] += 1  # a corrupted frame before any cycle: no clock yet
             return out
@@ -321,23 +262,43 @@ class EcuSession:
             return out
         p = self.pending
         if p is None:
-            self.pending = p = _Pending(counter, self.step, ts)
+            self.pending = p = PendingCycle(counter, self.step, ts)
         p.received.add(name)
         if verdict is not None and verdict.usable and d is not None:
-            s = d.signals
-            vals: tuple[tuple[str, str], ...] = ()
-            if name == dbc.WHEEL_SPEED:
-                vals = (("omega", "WheelSpeed_Omega"),)
-            elif name == dbc.LONG_ACCEL:
-                vals = (("a", "LongAccel_Ax"),)
-            elif name == dbc.PLANT_TRUTH:
-                vals = (("true_v_x", "PlantTruth_Vx"), ("true_theta", "PlantTruth_Theta"))
-            got = {key: float(s[sig]) for key, sig in vals}
-            if all(math.isfinite(x) for x in got.values()):  # a DBC integer always is
-                p.values.update(got)
+            take_values(p, name, d.signals)
         if p.received.issuperset(self.needed):
             out += self._flush(ts)
         return out
+
+    def _decode(self, frame: can.Message) -> tuple[Decoded | None, str | None]:
+        """The decoded frame (None if it does not decode) and its message name (None: unknown)."""
+        try:
+            d = self.codec.decode(frame)
+        except FrameDecodeError:
+            d = None
+        name = d.spec.name if d is not None else None
+        if name is None:
+            spec = self.codec.spec_for_id(frame.arbitration_id)
+            name = spec.name if spec is not None else None
+        return d, name
+
+    def _track_counter(self, counter: int, ts: float, out: list[can.Message]) -> bool:
+        """Advance the plant-cycle clock on a new alive counter (a cycle left over runs first,
+        into ``out``); whether the frame belongs to the current, not yet run cycle."""
+        if self.last_counter is None:
+            self.step = 0 if self.step < 0 else self.step + 1
+            self.last_counter = counter
+            return True
+        delta = counter_step(counter, self.last_counter)
+        if 0 < delta <= 8:
+            out += self._flush(ts)  # the rest of the previous cycle never came
+            self.step += delta
+            self.last_counter = counter
+            return True
+        if delta == 0:
+            # same cycle; a repeat after that cycle already ran is only counted
+            return self.pending is not None and self.pending.counter == counter
+        return False
 
     def on_idle(self, now: float) -> list[can.Message]:
         """Real time: run a cycle whose remaining frames are overdue (0.8 cycle), as it is.
@@ -435,26 +396,12 @@ class EcuSession:
                 out += self._unexpected(e, "the newest cycle of a backlog")
         return out
 
-    def _cycle(self, p: _Pending, ts: float) -> list[can.Message]:
+    def _cycle(self, p: PendingCycle, ts: float) -> list[can.Message]:
         t_start = time.perf_counter()
         core = self.core
         t = self.clock.at(self.step, ts) if not self.lockstep else p.step * self.dt
         self.t_last = t
-        # cycles between the last one run and this one got no frames at all: coast them
-        gap = p.step - core.k
-        blocked: tuple[BrakeStatus, str] | None = None
-        if core.started and gap > 0:
-            # cycles that got no frames at all coast on prediction, control unchanged. In real
-            # time a late ECU catches up by jumping its clock instead: coasting every missed
-            # cycle would cost more than it can afford and it would never catch up.
-            coast = gap if self.lockstep else min(gap, MAX_RT_COAST)
-            allow = self.mode == BrakeStatus.DRIVER_BRAKE
-            for _ in range(coast):
-                blocked = self._core_cycle(CycleInput(None, None, *(self.truth or ())), allow)
-                if blocked is not None:
-                    break  # the observer died coasting: this cycle passes through
-            core.k = p.step
-            self.skipped += gap
+        blocked = self._coast_gap(p.step)
         self.sup.poll(t)
         sups = [self.sup[n] for n in self.needed]
         v = p.values
@@ -463,13 +410,45 @@ class EcuSession:
             self.truth = (v["true_v_x"], v["true_theta"])
         if not core.started:
             core.k = p.step  # keep the ECU's manoeuvre clock on the plant's cycles
-        blocked = blocked or self._observer_blocked(v, have_y)
-        self._update_mode(
+        blocked = blocked or observer_blocked(core, self.truth, v, have_y, self.omega_rolling)
+        self.failsafe.update(
             t,
             timed_out=[s.name for s in sups if s.timed_out],
             invalid=[s for s in sups if s.state is not E2EState.VALID],
             blocked=blocked,
         )
+        out = self._decide(t, v, have_y, blocked)
+        self.cycles += 1
+        self.coasted += int(out.coasting)
+        frames = self._encode(p, out)
+        self.compute.add(time.perf_counter() - t_start)
+        return frames
+
+    def _coast_gap(self, step: int) -> Blocked | None:
+        """Coast the cycles between the last one run and ``step`` that got no frames at all.
+
+        They coast on prediction, control unchanged. In real time a late ECU catches up by
+        jumping its clock instead: coasting every missed cycle would cost more than it can
+        afford and it would never catch up. Returns why the observer died coasting, if it did.
+        """
+        core = self.core
+        gap = step - core.k
+        blocked: Blocked | None = None
+        if core.started and gap > 0:
+            coast = gap if self.lockstep else min(gap, MAX_RT_COAST)
+            allow = self.mode == BrakeStatus.DRIVER_BRAKE
+            for _ in range(coast):
+                blocked = self._core_cycle(CycleInput(None, None, *(self.truth or ())), allow)
+                if blocked is not None:
+                    break  # the observer died coasting: this cycle passes through
+            core.k = step
+            self.skipped += gap
+        return blocked
+
+    def _decide(
+        self, t: float, v: dict[str, float], have_y: bool, blocked: Blocked | None
+    ) -> CycleOutput:
+        """The core's output, or the driver pass-through when it is blocked or fails."""
         allow_abs = self.mode == BrakeStatus.DRIVER_BRAKE
         out: CycleOutput | None = None
         if blocked is None:
@@ -482,11 +461,13 @@ class EcuSession:
             if fault is None:
                 out = self.last_out
             else:
-                self._update_mode(t, [], [], fault)
+                self.failsafe.update(t, [], [], fault)
         if out is None:
-            out = self._pass_through(v.get("omega") if have_y else None)
-        self.cycles += 1
-        self.coasted += int(out.coasting)
+            out = pass_through(self.core, self.last_out, v.get("omega") if have_y else None)
+        return out
+
+    def _encode(self, p: PendingCycle, out: CycleOutput) -> list[can.Message]:
+        """This cycle's frames, with the fail-safe status; advances the alive counters."""
         status = out.status if self.mode == BrakeStatus.DRIVER_BRAKE else self.mode
         est_c = None
         if p.step % self.periods.estimate_every == 0:
@@ -494,11 +475,10 @@ class EcuSession:
             self.est_counter = (self.est_counter + 1) % 16
         frames = encode_outputs(self.codec, out, status, self.cmd_counter, p.counter, est_c)
         self.cmd_counter = (self.cmd_counter + 1) % 16
-        self.compute.add(time.perf_counter() - t_start)
         return frames
 
     # ------------------------------------------------------------------ observer trouble
-    def _core_cycle(self, inp: CycleInput, allow_abs: bool) -> tuple[BrakeStatus, str] | None:
+    def _core_cycle(self, inp: CycleInput, allow_abs: bool) -> Blocked | None:
         """One ``EcuCore.cycle`` (output in ``last_out``); on failure why, and a restart due.
 
         The core may fail half-way (the UKF stepped, k not counted), so after any failure its
@@ -519,132 +499,9 @@ class EcuSession:
             msg = f"observer failed: {type(e).__name__}: {e}"
             return self._lost("diverged", BrakeStatus.ERROR, msg, k)
 
-    def _lost(
-        self, cause: str, status: BrakeStatus, reason: str, k: int
-    ) -> tuple[BrakeStatus, str]:
+    def _lost(self, cause: str, status: BrakeStatus, reason: str, k: int) -> Blocked:
         self.core.k = k
         self.core.started = False
         self.observer_losses[cause] = self.observer_losses.get(cause, 0) + 1
         log.warning("ecu: run %s: %s; driver pass-through until it restarts", self.run_id, reason)
         return status, reason
-
-    def _observer_blocked(
-        self, v: dict[str, float], have_y: bool
-    ) -> tuple[BrakeStatus, str] | None:
-        """Why the core cannot run this cycle (status, reason), or None if it can."""
-        if self.strategy == "oracle" and self.truth is None:
-            return BrakeStatus.FAILSAFE_TIMEOUT, "no ABS_PlantTruth received yet (oracle)"
-        if self.core.started:
-            return None
-        if not have_y:
-            return BrakeStatus.FAILSAFE_TIMEOUT, "the observer waits for both sensor values"
-        if not v["omega"] >= self.omega_rolling:
-            return BrakeStatus.ERROR, (
-                f"wheel not rolling (omega {v['omega']:.2f} < {self.omega_rolling:.2f} rad/s): "
-                "the observer cannot start"
-            )
-        return None
-
-    def _pass_through(self, omega: float | None) -> CycleOutput:
-        """The driver's demand, rate-limited by the controller, while the observer is down."""
-        core = self.core
-        vp, op = core.op.vehicle, core.op
-        prev = self.last_out
-        if omega is None:
-            omega = prev.omega_hat if prev is not None else 0.0
-        v_guess = vp.r_m * omega  # what the observer would start from (free rolling)
-        v_ctrl = prev.v_x_hat if prev is not None else v_guess  # only ends an ABS phase
-        lambda_d = prev.lambda_d if prev is not None else 0.0
-        ctrl = core.ctrl.step(core.t_s, omega, v_ctrl, lambda_d, allow_abs=False)
-        core.last_torque = round(ctrl.torque_Nm / core.torque_lsb) * core.torque_lsb
-        core.k += 1
-        return CycleOutput(
-            core.last_torque,
-            False,
-            BrakeStatus.DRIVER_BRAKE,
-            v_guess,
-            op.theta0,
-            op.sigma0_0_per_m,
-            0.0,
-            lambda_d,
-            True,
-            omega,
-            0.0,
-            0.0,
-        )
-
-    def _update_mode(
-        self,
-        t: float,
-        timed_out: list[str],
-        invalid: list[Any],
-        blocked: tuple[BrakeStatus, str] | None,
-    ) -> None:
-        if timed_out or invalid or blocked is not None:
-            if timed_out:
-                kind, reason = BrakeStatus.FAILSAFE_TIMEOUT, f"{', '.join(timed_out)} timed out"
-            elif invalid:
-                kind, reason = BrakeStatus.FAILSAFE_INVALID, _invalid_reason(invalid)
-            else:
-                assert blocked is not None
-                kind, reason = blocked
-            ev = self.failsafe_events
-            entering = self.mode in (BrakeStatus.DRIVER_BRAKE, BrakeStatus.RECOVERING)
-            # observer trouble and data trouble are separate episodes, each with its reason
-            switching = kind != self.mode and BrakeStatus.ERROR in (kind, self.mode)
-            if not entering and switching and ev and ev[-1]["t_end"] is None:
-                ev[-1]["t_end"] = round(t, 6)
-            if entering or switching:
-                ev.append(
-                    {
-                        "kind": kind.name.lower(),
-                        "reason": reason,
-                        "t_start": round(t, 6),
-                        "t_end": None,
-                    }
-                )
-            self.mode = kind
-            self.good_run = 0
-            return
-        if self.mode == BrakeStatus.DRIVER_BRAKE:
-            return
-        self.good_run += 1
-        if self.good_run >= self.recover_cycles:
-            self.mode = BrakeStatus.DRIVER_BRAKE
-            if self.failsafe_events:
-                self.failsafe_events[-1]["t_end"] = round(t, 6)
-        else:
-            self.mode = BrakeStatus.RECOVERING
-
-
-def _invalid_reason(sups: list[Any]) -> str:
-    parts = []
-    for s in sups:
-        last = s.last.outcome.value if s.last is not None else "no frame yet"
-        parts.append(f"{s.name} {s.state.value} (last frame: {last})")
-    return "; ".join(parts)
-
-
-def encode_outputs(
-    codec: Codec, out: Any, status: int, counter: int, echo: int, est_counter: int | None
-) -> list[can.Message]:
-    """The frames one ECU cycle sends: the estimate (when due) first, then the command."""
-    frames: list[can.Message] = []
-    if est_counter is not None:
-        est = {
-            "EcuEstimate_VxHat": max(out.v_x_hat, 0.0),
-            "EcuEstimate_ThetaHat": out.theta_hat,
-            "EcuEstimate_Sigma0Hat": out.sigma0_hat,
-            "EcuEstimate_Slip": out.slip,
-            "EcuEstimate_LambdaD": out.lambda_d,
-            "EcuEstimate_Coasting": int(out.coasting),
-        }
-        frames.append(codec.encode(dbc.ECU_ESTIMATE, est, counter=est_counter))
-    cmd = {
-        "BrakeCmd_EchoCounter": echo,
-        "BrakeCmd_Torque": out.torque_Nm if math.isfinite(out.torque_Nm) else 0.0,
-        "BrakeCmd_AbsActive": int(out.abs_active),
-        "BrakeCmd_Status": int(status),
-    }
-    frames.append(codec.encode(dbc.BRAKE_CMD, cmd, counter=counter))
-    return frames

@@ -46,7 +46,8 @@ from abs_bench.protocol import BenchState, EcuStatusState
 from abs_bench.scenario import BUILTIN
 from ecu_app import ukf as ukf_mod
 from ecu_app.core import CycleInput
-from ecu_app.session import EcuSession, encode_outputs, make_core, quantisation_var
+from ecu_app.cycle import encode_outputs, make_core, quantisation_var
+from ecu_app.session import EcuSession
 from ecu_app.ukf import ConstrainedUKF, state_bounds
 from plant_emulator.core import PlantCore
 

@@ -502,8 +502,8 @@ def test_bench_table_quotes_the_json_and_never_invents_a_figure() -> None:
 
 def test_ecu_sleeps_then_polls_around_the_frames_it_expects() -> None:
     from abs_bench.protocol import EcuStatusState
+    from ecu_app.cycle import PendingCycle
     from ecu_app.node import EcuNode
-    from ecu_app.session import _Pending
 
     now = 1000.0
     channel = "abs-bench-wait-test"
@@ -517,9 +517,9 @@ def test_ecu_sleeps_then_polls_around_the_frames_it_expects() -> None:
         s.state, s.lockstep = EcuStatusState.RUNNING, True
         assert node._wait_s() == 0.05  # lockstep: no timer at all
         s.lockstep = False
-        s.pending = _Pending(3, 3, now - 0.0001)
+        s.pending = PendingCycle(3, 3, now - 0.0001)
         assert node._wait_s() == 0.0  # the rest of the cycle is about to land: poll
-        s.pending = _Pending(3, 3, now - 0.00051)
+        s.pending = PendingCycle(3, 3, now - 0.00051)
         assert node._wait_s() == pytest.approx(0.8 * s.dt - 0.00051 - realtime.SPIN_S)
         s.pending = None
         node._last_sensor_ts = now - 0.0005

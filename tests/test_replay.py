@@ -116,7 +116,8 @@ def test_a_lockstep_run_replays_bit_exact(run: Path, tmp_path: Path) -> None:
 
 def _kp_changed(kp: float) -> rp.SessionFactory:
     from ecu_app.core import EcuCore
-    from ecu_app.session import EcuSession, quantisation_var
+    from ecu_app.cycle import quantisation_var
+    from ecu_app.session import EcuSession
 
     def make(codec: Codec, strategy: str) -> EcuSession:
         s = EcuSession(codec, strategy)

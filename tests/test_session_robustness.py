@@ -18,7 +18,8 @@ from abs_bench.codec import Codec
 from abs_bench.errors import ObserverDivergedError
 from abs_bench.protocol import STRATEGIES, BenchState, BrakeStatus, EcuStatusState
 from abs_bench.scenario import BUILTIN
-from ecu_app.session import STALE_RUN_S, EcuSession, rolling_omega
+from ecu_app.failsafe import rolling_omega
+from ecu_app.session import STALE_RUN_S, EcuSession
 from plant_emulator.session import CONFLICT_EVIDENCE, BusConflictError, PlantSession
 
 CODEC = Codec()
