@@ -111,6 +111,10 @@ class EcuCore:
         self.omega_filt = 0.0
         self.last_omega = 0.0
         self.applied = 0.0  # follow_torque: the plant's applied torque as this ECU models it
+        # this cycle's control target (``_target``): speed, wheel speed, slip
+        self.v_ctrl = 0.0
+        self.omega_ctrl = 0.0
+        self.lambda_d = 0.0
 
     @property
     def t_s(self) -> float:
@@ -119,59 +123,20 @@ class EcuCore:
     def cycle(self, inp: CycleInput, allow_abs: bool = True) -> CycleOutput:
         """One cycle: observer predict/update with last cycle's torque, then control.
 
-        Plain float arithmetic except the one observer kernel call: this runs every 1 ms.
+        Plain float arithmetic except the one observer kernel call: this runs every 1 ms. The
+        steps hand their results over in attributes, not tuples, so a cycle allocates no more
+        than the filter's output list and the ``CycleOutput``.
         """
         vp = self.op.vehicle
-        dt = self.op.dt_s
         omega_meas, a_meas = inp.omega_meas, inp.a_meas
         y = None if omega_meas is None or a_meas is None else (omega_meas, a_meas)
-        if not self.started:
-            if omega_meas is None or a_meas is None:
-                raise DataError("the first ECU cycle needs both sensor values")
-            # rolling freely at the start, so r*omega is the best speed guess there is
-            self.ukf.reset(omega_meas, a_meas, vp.r_m * omega_meas)
-            # and then the measurement update with this cycle's y (eqs. 43-51), no time update.
-            # Eqs. 33-34 give x0, P0 as the prior E[x0] before any measurement; the loop then
-            # runs predict + update for every measurement y_k. SPEC 3's x0 is deliberately off
-            # the first measurement (1.1 x omega, a) with a P0 that does not come from R, so
-            # y_0 is not in it yet: skipping its update would throw away the first measurement.
-            # No time update first: the prior is stated at the instant of y_0 and no torque has
-            # acted since. Without it, v_x (weakly observable) kept the unconditioned prior's
-            # offset for the whole stop (+0.02 to -0.055 m/s, issue 12).
-            self.ukf.update((omega_meas, a_meas))
-            self.started = True
-            self.last_omega = omega_meas
-            self.v_ref = vp.r_m * omega_meas
-            self.omega_filt = omega_meas
-            x = self.ukf.x.tolist()
-            coasting = False
-        else:
-            if y is not None:
-                self.last_omega = y[0]
-            u = self.last_torque if self.torque_source is None else self._followed_torque()
-            # step returns the filter's own array; tolist() reads it into floats at once
-            x = self.ukf.step(u, y).tolist()
-            coasting = y is None
-        omega_hat, v_hat, a_hat, z_hat, theta_hat, sigma0_hat = x
-
-        lambda_d = reference_slip(theta_hat, self.slip_map)
-        v_ctrl, omega_ctrl = v_hat, omega_hat
-        if self.strategy == "oracle":
-            if inp.true_v_x is None or inp.true_theta is None:
-                raise DataError("the oracle strategy needs the ABS_PlantTruth frame every cycle")
-            v_ctrl = inp.true_v_x
-            lambda_d = reference_slip(inp.true_theta, self.slip_map)
-        elif self.strategy == "vref":
-            # classic production reference speed: r*omega filtered, decay bounded by a_lim
-            a = dt / (self.cp.vref_filter_tau_s + dt)
-            self.omega_filt += a * (self.last_omega - self.omega_filt)
-            self.v_ref = max(vp.r_m * self.omega_filt, self.v_ref - self.cp.vref_a_lim_mps2 * dt)
-            v_ctrl, omega_ctrl = self.v_ref, self.omega_filt
-            lambda_d = self.cp.vref_lambda_d
+        omega_hat, v_hat, a_hat, z_hat, theta_hat, sigma0_hat = self._observe(y)
+        self._target(inp, omega_hat, v_hat, theta_hat)
+        lambda_d = self.lambda_d
         out = self.ctrl.step(
-            self.k * dt,
-            omega_ctrl,
-            v_ctrl,
+            self.k * self.op.dt_s,
+            self.omega_ctrl,
+            self.v_ctrl,
             lambda_d,
             allow_abs=allow_abs and self.strategy != "locked",
         )
@@ -197,11 +162,67 @@ class EcuCore:
             sigma0_hat,
             min(max(slip(omega_hat, v_hat, vp), 0.0), 1.0),
             lambda_d,
-            coasting,
+            y is None,  # coasting: a first cycle without both values raises instead
             omega_hat,
             a_hat,
             z_hat,
         )
+
+    def _observe(self, y: tuple[float, float] | None) -> list[float]:
+        """The observer's step: started from the first measurement, then predict + update.
+
+        Returns the state estimate ``[omega, v_x, a, z, theta, sigma0]`` as floats.
+        """
+        if not self.started:
+            if y is None:
+                raise DataError("the first ECU cycle needs both sensor values")
+            omega_meas, a_meas = y
+            vp = self.op.vehicle
+            # rolling freely at the start, so r*omega is the best speed guess there is
+            self.ukf.reset(omega_meas, a_meas, vp.r_m * omega_meas)
+            # and then the measurement update with this cycle's y (eqs. 43-51), no time update.
+            # Eqs. 33-34 give x0, P0 as the prior E[x0] before any measurement; the loop then
+            # runs predict + update for every measurement y_k. SPEC 3's x0 is deliberately off
+            # the first measurement (1.1 x omega, a) with a P0 that does not come from R, so
+            # y_0 is not in it yet: skipping its update would throw away the first measurement.
+            # No time update first: the prior is stated at the instant of y_0 and no torque has
+            # acted since. Without it, v_x (weakly observable) kept the unconditioned prior's
+            # offset for the whole stop (+0.02 to -0.055 m/s, issue 12).
+            self.ukf.update((omega_meas, a_meas))
+            self.started = True
+            self.last_omega = omega_meas
+            self.v_ref = vp.r_m * omega_meas
+            self.omega_filt = omega_meas
+            x: list[float] = self.ukf.x.tolist()
+            return x
+        if y is not None:
+            self.last_omega = y[0]
+        u = self.last_torque if self.torque_source is None else self._followed_torque()
+        # step returns the filter's own array; tolist() reads it into floats at once
+        x = self.ukf.step(u, y).tolist()
+        return x
+
+    def _target(self, inp: CycleInput, omega_hat: float, v_hat: float, theta_hat: float) -> None:
+        """The strategy's speed and slip target: sets ``v_ctrl``, ``omega_ctrl``, ``lambda_d``.
+
+        ukf: the estimates and ``lambda_d(theta_hat)``; oracle: the plant's truth; vref: the
+        classic production reference speed with a fixed slip target.
+        """
+        self.lambda_d = reference_slip(theta_hat, self.slip_map)
+        self.v_ctrl, self.omega_ctrl = v_hat, omega_hat
+        if self.strategy == "oracle":
+            if inp.true_v_x is None or inp.true_theta is None:
+                raise DataError("the oracle strategy needs the ABS_PlantTruth frame every cycle")
+            self.v_ctrl = inp.true_v_x
+            self.lambda_d = reference_slip(inp.true_theta, self.slip_map)
+        elif self.strategy == "vref":
+            # classic production reference speed: r*omega filtered, decay bounded by a_lim
+            vp, dt = self.op.vehicle, self.op.dt_s
+            a = dt / (self.cp.vref_filter_tau_s + dt)
+            self.omega_filt += a * (self.last_omega - self.omega_filt)
+            self.v_ref = max(vp.r_m * self.omega_filt, self.v_ref - self.cp.vref_a_lim_mps2 * dt)
+            self.v_ctrl, self.omega_ctrl = self.v_ref, self.omega_filt
+            self.lambda_d = self.cp.vref_lambda_d
 
     def _followed_torque(self) -> float:
         """The torque the plant applied over the last cycle, from the followed command."""
