@@ -3,6 +3,7 @@
 - :mod:`.keying`: which run and sensor cycle each frame belongs to; ECU frames keyed by it
 - :mod:`.compare`: two keyed streams compared as they come, within a :class:`Tolerance`
 - :mod:`.regression`: :func:`replay`, the trace's plant side into a :class:`Session`
+- :mod:`.notes`: the report's sensor side, run boundaries and notes
 - :mod:`.stimulate`: :func:`play_onto_bus`, the trace's plant side onto a bus, answers recorded
 - :mod:`.output`: report.json, report.txt and the CSVs, written as the replay goes
 - :mod:`.plots`: recorded against replayed torque and estimates (``--plots``)

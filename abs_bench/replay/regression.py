@@ -38,13 +38,12 @@ from ..trace import TraceReader
 from .compare import (
     DIFFERENT,
     EXIT_CODES,
-    IDENTICAL,
-    NOT_COMPARABLE,
     RowSink,
     StreamingCompare,
     Tolerance,
 )
 from .keying import COMPARED, RUN_GAP_S, CycleTracker, EcuFrame, FrameStream, sides
+from .notes import boundaries, not_comparable, replay_notes, sensor_side
 
 
 class Session(Protocol):
@@ -123,10 +122,6 @@ class ReplayResult:
     def diverged(self) -> bool:
         return self.verdict == DIFFERENT
 
-
-#: A command divergence before this manoeuvre time is "early": the sign of a trace this ECU
-#: build did not record (another implementation, or a wheel that answered other commands).
-EARLY_S = 0.5
 
 #: How far back a followed command is looked up (cycles): older than this, it is the last one
 #: seen before (the plant holds its last command).
@@ -283,89 +278,6 @@ def _strategy(trace: Path, strategy: str | None, codec: Codec) -> tuple[str, str
     return strategy or found or "ukf", source, found
 
 
-def _sensor_side(feed: _Feed) -> dict[str, Any]:
-    """Sensor frames failing their checks: in the trace, and as the replayed ECU saw them."""
-    t = feed.tracker
-    ecu: dict[str, dict[str, Any]] = {}
-    for rep in feed.ecu_reports:
-        for name, sup in (rep.get("supervision") or {}).items():
-            e = ecu.setdefault(name, {"frames": 0, "failed": {}, "lost_frames": 0, "timeouts": 0})
-            e["frames"] += int(sup.get("frames", 0))
-            e["lost_frames"] += int(sup.get("lost_frames", 0))
-            e["timeouts"] += len(sup.get("timeouts", []))
-            for k, v in (sup.get("counts") or {}).items():
-                if k != "ok" and v:
-                    e["failed"][k] = e["failed"].get(k, 0) + int(v)
-    return {
-        "trace_sensor_frames": dict(t.sensor_frames),
-        "trace_sensor_frames_failing_checks": dict(t.bad_sensor),
-        "ecu_supervision": ecu,
-        "ecu_cycles": sum(int(r.get("cycles", 0)) for r in feed.ecu_reports),
-        "ecu_failsafe_events": sum(len(r.get("failsafe_events", [])) for r in feed.ecu_reports),
-    }
-
-
-def _not_comparable(feed: _Feed, sensor: dict[str, Any]) -> str | None:
-    """Why nothing could be compared, if so."""
-    if not any(feed.recorded.counts[n] for n in COMPARED):
-        return "the trace holds no recorded ABS_BrakeCmd or ABS_EcuEstimate to compare with"
-    if not sensor["trace_sensor_frames"]:
-        return "the trace holds no plant-side sensor frames, so nothing drove the ECU"
-    if not any(feed.replayed.counts[n] for n in COMPARED):
-        bad = sensor["trace_sensor_frames_failing_checks"]
-        why = (
-            " ("
-            + ", ".join(f"{n} {k} of {sensor['trace_sensor_frames'][n]}" for n, k in bad.items())
-            + " sensor frames fail their E2E checks)"
-            if bad
-            else ""
-        )
-        return (
-            f"the replayed ECU ran {sensor['ecu_cycles']} cycles and sent no ABS_BrakeCmd or "
-            f"ABS_EcuEstimate{why}"
-        )
-    return None
-
-
-def _looks_foreign(
-    feed: _Feed, comparison: dict[str, Any], strategy: str, announced: str | None
-) -> list[str]:
-    """Why the trace does not look like this build's own lockstep recording."""
-    why = []
-    runs = feed.tracker.runs
-    if not feed.tracker.handshake_seen:
-        why.append("no ABS_BenchCtrl handshake")
-    if any(r.lockstep is False for r in runs):
-        why.append("recorded in real time (BenchCtrl_Lockstep 0)")
-    if announced is None:
-        why.append("no ABS_EcuStatus: the recording ECU did not say its strategy")
-    elif announced != strategy:
-        why.append(f"recorded with strategy {announced}, replayed with {strategy}")
-    fd = (comparison.get("first_divergence_by_message") or {}).get(dbc.BRAKE_CMD)
-    if fd and fd["t_s"] < EARLY_S:
-        why.append(f"the commands differ already at t = {fd['t_s']:.3f} s of the run")
-    return why
-
-
-def _drift(comparison: dict[str, Any]) -> str | None:
-    """How far the replay ran away from the recording, in the signals that say it."""
-    w = comparison.get("max_abs_diff") or {}
-    parts = []
-    for sig, unit in (
-        ("BrakeCmd_Torque", "Nm"),
-        ("EcuEstimate_VxHat", "m/s"),
-        ("EcuEstimate_ThetaHat", ""),
-    ):
-        x = w.get(sig)
-        if x and x["max_abs_diff"] > 0:
-            u = f" {unit}" if unit else ""
-            parts.append(
-                f"{sig} RMS {x['rms_diff']:.4g}{u}, max {x['max_abs_diff']:.4g}{u} at "
-                f"t = {x['t_s']:.3f} s"
-            )
-    return "; ".join(parts) or None
-
-
 def replay(
     trace: Path,
     *,
@@ -393,27 +305,21 @@ def replay(
     reader = TraceReader(trace, codec)
     strategy, strategy_source, announced = _strategy(trace, strategy, codec)
     follow = RecordedTorque() if follow_recorded_torque else None
-    session = (
-        session_factory(codec, strategy, torque_source=follow)
-        if follow is not None
-        else session_factory(codec, strategy)
-    )
+    session = _session(session_factory, codec, strategy, follow)
     dt = codec.spec(dbc.WHEEL_SPEED).cycle_s
     tracker = CycleTracker(codec, run_gap_s)
     cmp = StreamingCompare(codec, tol, dt, transient_s, rows)
     cmp.run_ids = _RunIds(tracker)
     feed = _Feed(codec, session, reader, tracker, cmp, follow, progress)
-    t_wall, t_cpu = time.perf_counter(), time.process_time()
-    feed.run()
-    feed.finish(trace)
-    wall = time.perf_counter() - t_wall
-    cpu = time.process_time() - t_cpu
+    wall, cpu = _run(feed, trace)
     run_ids = [r.run_id for r in tracker.runs]
     cmp.run_ids = run_ids
-    sensor = _sensor_side(feed)
-    comparison = cmp.result(feed.recorded, feed.replayed, _not_comparable(feed, sensor))
-    notes = _notes(feed, comparison, sensor, strategy, announced, follow)
-    c = feed.counts
+    sensor = sensor_side(tracker, feed.ecu_reports)
+    why_not = not_comparable(feed.recorded, feed.replayed, sensor)
+    comparison = cmp.result(feed.recorded, feed.replayed, why_not)
+    notes = replay_notes(
+        tracker, feed.ecu_reports, comparison, sensor, strategy, announced, follow is not None
+    )
     report: dict[str, Any] = {
         "trace": str(trace),
         "format": reader.format_name,
@@ -422,6 +328,42 @@ def replay(
         "strategy_source": strategy_source,
         "timeout_factor": timeout_factor,
         "follow_recorded_torque": follow is not None,
+        **_frame_counts(feed),
+        "runs": [dataclasses.asdict(r) for r in tracker.runs],
+        "run_boundaries": boundaries(tracker),
+        "sensor_side": sensor,
+        "notes": notes,
+        "comparison": comparison,
+        "run_ids": run_ids,
+        "ecu_reports": feed.ecu_reports,
+        **_speed(feed.counts["frames"], wall, cpu),
+    }
+    if follow is not None:
+        report["followed_commands"] = {"cycles": follow.lookups, "from_a_command": follow.used}
+    return ReplayResult(report)
+
+
+def _session(
+    factory: SessionFactory, codec: Codec, strategy: str, follow: RecordedTorque | None
+) -> Session:
+    """The fresh ECU session, following the recorded torque if asked to."""
+    if follow is not None:
+        return factory(codec, strategy, torque_source=follow)
+    return factory(codec, strategy)
+
+
+def _run(feed: _Feed, trace: Path) -> tuple[float, float]:
+    """Feed the whole trace; the wall-clock and CPU seconds it took."""
+    t_wall, t_cpu = time.perf_counter(), time.process_time()
+    feed.run()
+    feed.finish(trace)
+    return time.perf_counter() - t_wall, time.process_time() - t_cpu
+
+
+def _frame_counts(feed: _Feed) -> dict[str, Any]:
+    """The report's frame counts: read, fed, ignored, and those the DBC or decoder refused."""
+    c = feed.counts
+    return {
         "frames_read": c["frames"],
         "plant_frames_fed": c["plant_frames_fed"],
         "ecu_status_frames_ignored": c["ecu_status_frames"],
@@ -430,22 +372,18 @@ def replay(
         "frames_not_matching_dbc": len(feed.bad_frames),
         "frames_not_matching_dbc_examples": feed.bad_frames[:10],
         "undecodable_ecu_frames": feed.recorded.undecodable[:10],
-        "runs": [dataclasses.asdict(r) for r in tracker.runs],
-        "run_boundaries": _boundaries(tracker),
-        "sensor_side": sensor,
-        "notes": notes,
-        "comparison": comparison,
-        "run_ids": run_ids,
-        "ecu_reports": feed.ecu_reports,
+    }
+
+
+def _speed(frames: int, wall: float, cpu: float) -> dict[str, Any]:
+    """The replay's own speed, by wall clock and by CPU time."""
+    return {
         "replay_wall_s": round(wall, 3),
-        "frames_per_s": round(c["frames"] / wall) if wall > 0 else None,
+        "frames_per_s": round(frames / wall) if wall > 0 else None,
         # on a shared host the wall clock says more about the others: CPU time is this replay's
         "replay_cpu_s": round(cpu, 3),
-        "frames_per_cpu_s": round(c["frames"] / cpu) if cpu > 0 else None,
+        "frames_per_cpu_s": round(frames / cpu) if cpu > 0 else None,
     }
-    if follow is not None:
-        report["followed_commands"] = {"cycles": follow.lookups, "from_a_command": follow.used}
-    return ReplayResult(report)
 
 
 class _RunIds(Sequence[int | None]):
@@ -465,81 +403,3 @@ class _RunIds(Sequence[int | None]):
         if isinstance(i, slice):
             return [r.run_id for r in self.t.runs[i]]
         return self.t.runs[i].run_id
-
-
-def _boundaries(t: CycleTracker) -> str:
-    """One line: how the runs were delimited."""
-    if t.handshake_seen:
-        return f"{len(t.runs)} run(s) from the ABS_BenchCtrl handshake"
-    if not t.runs:
-        return "no ABS_BenchCtrl handshake and no valid sensor frame: no run inferred"
-    parts = [
-        f"run {i} {r.inferred} (t = {r.t_first:.6f} .. {r.t_last:.6f} s, {r.cycles} cycles)"
-        for i, r in enumerate(t.runs)
-    ]
-    return (
-        f"no ABS_BenchCtrl handshake: {len(t.runs)} run(s) inferred from the sensor frames' "
-        f"alive counters and timestamps (a new run after a pause > {t.gap_s:g} s), real-time "
-        "clock: " + "; ".join(parts)
-    )
-
-
-def _notes(
-    feed: _Feed,
-    comparison: dict[str, Any],
-    sensor: dict[str, Any],
-    strategy: str,
-    announced: str | None,
-    follow: RecordedTorque | None,
-) -> list[str]:
-    notes = []
-    verdict = comparison["verdict"]
-    if not feed.tracker.handshake_seen:
-        notes.append(_boundaries(feed.tracker))
-    bad = sensor["trace_sensor_frames_failing_checks"]
-    if bad:
-        notes.append(
-            "sensor frames failing their E2E checks in the trace: "
-            + ", ".join(f"{n} {k} of {sensor['trace_sensor_frames'][n]}" for n, k in bad.items())
-        )
-    events = [e for r in feed.ecu_reports for e in r.get("failsafe_events", [])]
-    if events:
-        e = events[0]
-        why_fs = f" ({e['reason']})" if e.get("reason") else ""
-        notes.append(
-            f"the replayed ECU went to fail-safe {len(events)} time(s), first {e['kind']} at "
-            f"t = {e['t_start']:.3f} s{why_fs}: it passed the driver's demand through, as a live "
-            "ECU does, so its frames differ from a recording made without that fault"
-        )
-    if sensor["trace_sensor_frames"] and sensor["ecu_cycles"] == 0:
-        notes.append(
-            "the replayed ECU ran 0 cycles: no sensor frame with a valid alive counter and CRC "
-            "ever started its clock, so it sent nothing, not even a fail-safe command"
-        )
-    if verdict not in (IDENTICAL, NOT_COMPARABLE):
-        for r in feed.tracker.runs:
-            if r.lockstep is False:
-                notes.append(
-                    f"run {r.run_id} was recorded in real time: its ECU worked on arrival "
-                    "times and backlogs, which a trace does not hold, so differences are expected"
-                )
-    why = _looks_foreign(feed, comparison, strategy, announced)
-    if follow is not None:
-        notes.append(
-            "followed the recorded torque: each cycle the replayed ECU's observer input and "
-            "actuator state were the recorded ABS_BrakeCmd as the plant applies it (capped by "
-            "the driver's ramp, through the actuator's rate and magnitude limits); its own "
-            "commands were computed and compared"
-        )
-    elif why and verdict == DIFFERENT and not events:
-        drift = _drift(comparison)
-        notes.append(
-            "this trace does not look like this build's own lockstep recording ("
-            + "; ".join(why)
-            + "). The replayed ECU acts on its own new commands while the recorded wheel "
-            "answered the recorded ones, so it drifts"
-            + (f" ({drift})" if drift else "")
-            + ". Replay with --follow-recorded-torque to drive the observer and the controller "
-            "with the torque the trace says was applied."
-        )
-    return notes
