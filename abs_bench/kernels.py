@@ -17,8 +17,9 @@ directory (``NUMBA_CACHE_DIR`` overrides both). The first start after an install
 change compiles (about 3 s for these and the filter's); later starts load from the cache
 (about 0.2 s). Call :func:`warm_up` before a node announces itself ready, so no compilation
 falls into the loop. numba's cache checks only the caller's own file: a kernel in another file
-that inlines these (``ecu_app.ukf``) keeps running the old code after an edit here unless it
-recompiles, which ``ecu_app.ukf.refresh_stale_cache`` does. Kernels within this file are safe.
+that inlines these (``ecu_app.ukf_kernels``) keeps running the old code after an edit here
+unless it recompiles, which ``ecu_app.ukf_kernels.refresh_stale_cache`` does. Kernels within
+this file are safe.
 """
 
 from __future__ import annotations

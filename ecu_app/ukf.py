@@ -6,12 +6,9 @@ eqs. 33-51 with the sigma points projected into a feasible box after drawing (eq
 propagation (eq. 39) and when redrawn from the a-priori estimate for the output prediction
 (eqs. 43-44); the covariance update uses ``P = P- - K P_y K^T`` (eq. 51 in the paper is a typo).
 
-The whole step is one compiled kernel (:func:`ukf_step`) of plain loops over the 13x6 sigma
-array: a hand-written 6x6 Cholesky (numba's ``np.linalg`` would need scipy), the projection as
-a clip, propagation through the shared process model ``abs_bench.kernels.observer_f_into``,
-and the 2x2 inverse of ``P_y`` written out. numpy's per-call overhead made the vectorised
-version cost ~80 µs per step for ~2 µs of arithmetic. :class:`ConstrainedUKF` is the thin
-stateful shell: it validates input, owns the arrays and turns kernel status codes into errors.
+The whole step is one compiled kernel (``ecu_app.ukf_kernels.ukf_step``, which says how).
+:class:`ConstrainedUKF` is the thin stateful shell: it validates input, owns the arrays and
+turns kernel status codes into errors.
 The sigma-point convention is filterpy's ``JulierSigmaPoints(6, kappa=beta)`` (upper Cholesky
 factor ``U`` of ``(N+beta)*P``, ``U^T U = (N+beta) P``, its rows as offsets), so the tests can
 compare the two filters.
@@ -19,52 +16,41 @@ compare the two filters.
 
 from __future__ import annotations
 
-import hashlib
-import logging
 import math
 import time
-from pathlib import Path
 
 import numpy as np
-from numba import njit
 
 from abs_bench import kernels
 from abs_bench.errors import ConfigError, DataError, ObserverDivergedError
-from abs_bench.kernels import N_MEAS, N_STATE, observer_f_into, observer_g_into
+from abs_bench.kernels import N_MEAS, N_STATE
 from abs_bench.params import ObserverParams
 
-log = logging.getLogger(__name__)
-
-N_SIGMA = 2 * N_STATE + 1
-"""Number of sigma points, 2N+1 (eq. 35)."""
-
-# packed filter configuration (one float64 array, built once per filter)
-C_NB = 0  # N + beta = eta^2 (eq. 36)
-C_W0 = 1  # weight of the centre point, beta/(N+beta) (eq. 42)
-C_WI = 2  # weight of the others, 1/(2(N+beta))
-C_Q = 3  # diagonal of Q, 6 values
-C_R = C_Q + N_STATE  # diagonal of R (incl. quantisation variance), 2 values
-C_LO = C_R + N_MEAS  # lower corner of the feasible box, 6 values
-C_HI = C_LO + N_STATE  # upper corner, 6 values
-C_DT = C_HI + N_STATE  # observer step [s]
-C_NSUB = C_DT + 1  # z sub-steps per observer step
-N_CFG = C_NSUB + 1
-
-# rows of the (W_ROWS, 6) workspace
-W_L = 0  # rows 0-5: lower Cholesky factor L of (N+beta)*P (U = L^T)
-W_P = N_STATE  # rows 6-11: the new covariance before it is accepted
-W_X = 2 * N_STATE  # row 12: the new state before it is accepted
-W_TMP = W_X + 1  # row 13: one sigma point while it is propagated
-W_AUX = W_TMP + 1  # row 14: diagnostics ([0] = det P_y of the last update)
-W_ROWS = W_AUX + 1
-
-# kernel status codes
-OK = 0
-PREDICT_NOT_PD = 1
-PREDICT_NON_FINITE = 2
-UPDATE_NOT_PD = 3
-UPDATE_PY_NOT_PD = 4
-UPDATE_NON_FINITE = 5
+from .ukf_kernels import (
+    C_DT,
+    C_HI,
+    C_LO,
+    C_NB,
+    C_NSUB,
+    C_Q,
+    C_R,
+    C_W0,
+    C_WI,
+    N_CFG,
+    N_SIGMA,
+    OK,
+    PREDICT_NON_FINITE,
+    PREDICT_NOT_PD,
+    UPDATE_NON_FINITE,
+    UPDATE_NOT_PD,
+    UPDATE_PY_NOT_PD,
+    W_AUX,
+    W_ROWS,
+    refresh_stale_cache,
+    ukf_predict,
+    ukf_step,
+    ukf_update,
+)
 
 
 def state_bounds(params: ObserverParams) -> tuple[np.ndarray, np.ndarray]:
@@ -99,286 +85,6 @@ def pack_config(params: ObserverParams, quantisation_var: tuple[float, float]) -
     cfg[C_DT] = params.dt_s
     cfg[C_NSUB] = params.z_substeps
     return cfg
-
-
-# ---------------------------------------------------------------------------- kernels
-
-
-@njit(cache=True)
-def cholesky_lower(A: np.ndarray, scale: float, L: np.ndarray) -> bool:
-    """L with L L^T = scale*A for a 6x6 A (lower triangle read); False if not pos. definite.
-
-    The Cholesky-Banachiewicz order; the strict upper triangle of L is zeroed.
-    """
-    n = A.shape[0]
-    for j in range(n):
-        s = scale * A[j, j]
-        for k in range(j):
-            s -= L[j, k] * L[j, k]
-        if not s > 0.0:  # also catches NaN
-            return False
-        d = math.sqrt(s)
-        L[j, j] = d
-        for i in range(j + 1, n):
-            t = scale * A[i, j]
-            for k in range(j):
-                t -= L[i, k] * L[j, k]
-            L[i, j] = t / d
-            L[j, i] = 0.0
-    return True
-
-
-@njit(cache=True)
-def project_row(s: np.ndarray, cfg: np.ndarray) -> None:
-    """Phi of eqs. 37/39/44 on one sigma point, in place: for a box the projection is a clip."""
-    for j in range(N_STATE):
-        v = s[j]
-        lo = cfg[C_LO + j]
-        hi = cfg[C_HI + j]
-        if v < lo:
-            v = lo
-        if v > hi:
-            v = hi
-        s[j] = v
-
-
-@njit(cache=True)
-def draw_sigma_points(
-    x: np.ndarray, P: np.ndarray, cfg: np.ndarray, L: np.ndarray, chi: np.ndarray
-) -> bool:
-    """Projected sigma points of (x, P) into chi (eqs. 35/43 with 37/44); False if P is not PD.
-
-    chi[0] = x, chi[1+i] = x + U[i], chi[7+i] = x - U[i] with U = L^T the upper factor of
-    (N+beta)*P, as filterpy's JulierSigmaPoints.
-    """
-    if not cholesky_lower(P, cfg[C_NB], L):
-        return False
-    for j in range(N_STATE):
-        chi[0, j] = x[j]
-    for i in range(N_STATE):
-        for j in range(N_STATE):
-            u = L[j, i]  # U[i, j]
-            chi[1 + i, j] = x[j] + u
-            chi[1 + N_STATE + i, j] = x[j] - u
-    for i in range(N_SIGMA):
-        project_row(chi[i], cfg)
-    return True
-
-
-@njit(cache=True)
-def _all_finite(x: np.ndarray, P: np.ndarray) -> bool:
-    for i in range(N_STATE):
-        if not math.isfinite(x[i]):
-            return False
-        for j in range(N_STATE):
-            if not math.isfinite(P[i, j]):
-                return False
-    return True
-
-
-@njit(cache=True)
-def _accept(x: np.ndarray, P: np.ndarray, ws: np.ndarray) -> None:
-    for i in range(N_STATE):
-        x[i] = ws[W_X, i]
-        for j in range(N_STATE):
-            P[i, j] = ws[W_P + i, j]
-
-
-@njit(cache=True)
-def ukf_predict(
-    x: np.ndarray,
-    P: np.ndarray,
-    chi_f: np.ndarray,
-    ws: np.ndarray,
-    cfg: np.ndarray,
-    vp: np.ndarray,
-    M_b: float,
-) -> int:
-    """Time update, eqs. 35-42, in place on (x, P); chi_f gets the propagated points.
-
-    Draw and project, propagate through f and project again, then the weighted mean and
-    covariance plus Q. x and P change only if the result is finite; returns a status code.
-    """
-    L = ws[W_L : W_L + N_STATE]
-    if not draw_sigma_points(x, P, cfg, L, chi_f):
-        return PREDICT_NOT_PD
-    dt = cfg[C_DT]
-    n_sub = int(cfg[C_NSUB])
-    tmp = ws[W_TMP]
-    for i in range(N_SIGMA):
-        row = chi_f[i]
-        for j in range(N_STATE):
-            tmp[j] = row[j]
-        observer_f_into(tmp, M_b, vp, dt, n_sub, row)  # eq. 38
-        project_row(row, cfg)  # eq. 39
-    w0 = cfg[C_W0]
-    wi = cfg[C_WI]
-    xn = ws[W_X]
-    for j in range(N_STATE):  # eq. 40
-        s = w0 * chi_f[0, j]
-        for i in range(1, N_SIGMA):
-            s += wi * chi_f[i, j]
-        xn[j] = s
-    Pn = ws[W_P : W_P + N_STATE]
-    for a in range(N_STATE):  # eq. 41, upper triangle mirrored: exactly symmetric
-        for b in range(a, N_STATE):
-            s = w0 * (chi_f[0, a] - xn[a]) * (chi_f[0, b] - xn[b])
-            for i in range(1, N_SIGMA):
-                s += wi * (chi_f[i, a] - xn[a]) * (chi_f[i, b] - xn[b])
-            if a == b:
-                s += cfg[C_Q + a]
-            Pn[a, b] = s
-            Pn[b, a] = s
-    if not _all_finite(xn, Pn):
-        return PREDICT_NON_FINITE
-    _accept(x, P, ws)
-    return OK
-
-
-@njit(cache=True)
-def ukf_update(
-    x: np.ndarray,
-    P: np.ndarray,
-    chi: np.ndarray,
-    ws: np.ndarray,
-    cfg: np.ndarray,
-    y0: float,
-    y1: float,
-) -> int:
-    """Measurement update, eqs. 43-51, in place on (x, P); chi gets the redrawn points.
-
-    The output prediction redraws projected sigma points from the a-priori (x-, P-) (eqs.
-    43-44, not the propagated ones), then P_y, P_xy, K = P_xy P_y^-1 with the 2x2 inverse,
-    x = x- + K (y - y_hat) and P = P- - K P_y K^T. Returns a status code.
-    """
-    L = ws[W_L : W_L + N_STATE]
-    if not draw_sigma_points(x, P, cfg, L, chi):
-        return UPDATE_NOT_PD
-    w0 = cfg[C_W0]
-    wi = cfg[C_WI]
-    # eqs. 45-46: gamma_i = g(chi_i) = [omega, v_x'], y_hat their weighted mean
-    gam = ws[W_TMP, 0:N_MEAS]
-    observer_g_into(chi[0], gam)
-    yh0 = w0 * gam[0]
-    yh1 = w0 * gam[1]
-    for i in range(1, N_SIGMA):
-        observer_g_into(chi[i], gam)
-        yh0 += wi * gam[0]
-        yh1 += wi * gam[1]
-    # eqs. 47-48: P_y and P_xy, with the deviations of the redrawn points from x-
-    p00 = cfg[C_R]
-    p01 = 0.0
-    p11 = cfg[C_R + 1]
-    xn = ws[W_X]
-    Pn = ws[W_P : W_P + N_STATE]
-    for a in range(N_STATE):  # P_xy parked in columns 0-1 of Pn
-        Pn[a, 0] = 0.0
-        Pn[a, 1] = 0.0
-    for i in range(N_SIGMA):
-        wt = w0 if i == 0 else wi
-        observer_g_into(chi[i], gam)
-        d0 = gam[0] - yh0
-        d1 = gam[1] - yh1
-        p00 += wt * d0 * d0
-        p01 += wt * d0 * d1
-        p11 += wt * d1 * d1
-        for a in range(N_STATE):
-            dx = wt * (chi[i, a] - x[a])
-            Pn[a, 0] += dx * d0
-            Pn[a, 1] += dx * d1
-    det = p00 * p11 - p01 * p01
-    ws[W_AUX, 0] = det
-    if not det > 0.0:
-        return UPDATE_PY_NOT_PD
-    i00 = p11 / det
-    i01 = -p01 / det
-    i11 = p00 / det
-    e0 = y0 - yh0
-    e1 = y1 - yh1
-    # K (eq. 49) in the scratch row pair: K[a] = P_xy[a] P_y^-1, then x (eq. 50)
-    K = ws[W_L : W_L + N_STATE]  # the factor L is no longer needed
-    for a in range(N_STATE):
-        k0 = Pn[a, 0] * i00 + Pn[a, 1] * i01
-        k1 = Pn[a, 0] * i01 + Pn[a, 1] * i11
-        K[a, 0] = k0
-        K[a, 1] = k1
-        xn[a] = x[a] + k0 * e0 + k1 * e1
-    # eq. 51 (corrected): P = P- - K P_y K^T, symmetric by construction
-    for a in range(N_STATE):
-        kp0 = K[a, 0] * p00 + K[a, 1] * p01
-        kp1 = K[a, 0] * p01 + K[a, 1] * p11
-        for b in range(a, N_STATE):
-            s = P[a, b] - (kp0 * K[b, 0] + kp1 * K[b, 1])
-            if b != a:
-                kq0 = K[b, 0] * p00 + K[b, 1] * p01
-                kq1 = K[b, 0] * p01 + K[b, 1] * p11
-                s = 0.5 * (s + P[b, a] - (kq0 * K[a, 0] + kq1 * K[a, 1]))
-            Pn[a, b] = s
-            Pn[b, a] = s
-    if not _all_finite(xn, Pn):
-        return UPDATE_NON_FINITE
-    _accept(x, P, ws)
-    return OK
-
-
-@njit(cache=True)
-def ukf_step(
-    x: np.ndarray,
-    P: np.ndarray,
-    chi_f: np.ndarray,
-    chi: np.ndarray,
-    ws: np.ndarray,
-    cfg: np.ndarray,
-    vp: np.ndarray,
-    M_b: float,
-    has_y: bool,
-    y0: float,
-    y1: float,
-) -> int:
-    """Predict, then update if a measurement came: one call per 1 ms cycle."""
-    status = ukf_predict(x, P, chi_f, ws, cfg, vp, M_b)
-    if status != OK or not has_y:
-        return status
-    return ukf_update(x, P, chi, ws, cfg, y0, y1)
-
-
-_INLINES_KERNELS = (ukf_predict, ukf_update, ukf_step)
-"""The kernels here that inline ``abs_bench.kernels`` (f and g) into their machine code."""
-_STAMP_NAME = "ecu_app.ukf.kernels-sha256"
-_cache_checked = False
-
-
-def refresh_stale_cache(force: bool = False) -> bool:
-    """Drop the cached machine code of the filter if ``abs_bench/kernels.py`` has changed.
-
-    numba's cache checks only the timestamp of the caller's own source file (numba issue
-    #1833): after an edit of f in ``abs_bench/kernels.py`` the cached ``ukf_step`` would still
-    run the old f, inlined. So a hash of that file is kept next to the cache; when it differs,
-    the kernels that inline it are recompiled. Runs once per process (at the first filter);
-    returns True if it recompiled.
-    """
-    global _cache_checked
-    if _cache_checked and not force:
-        return False
-    _cache_checked = True
-    stamp = hashlib.sha256(Path(str(kernels.__file__)).read_bytes()).hexdigest()
-    cache_dir = ukf_step.stats.cache_path
-    if cache_dir is None:  # no cache, nothing stale
-        return False
-    path = Path(cache_dir) / _STAMP_NAME
-    try:
-        old = path.read_text().strip()
-    except OSError:
-        old = ""
-    if old == stamp:
-        return False
-    for d in _INLINES_KERNELS:  # callees first: ukf_step inlines the other two
-        d.recompile()
-    try:
-        path.write_text(stamp + "\n")
-    except OSError:  # an unwritable cache only costs a compile per start
-        log.warning("cannot write %s: the filter kernels compile at every start", path)
-    return True
 
 
 _MESSAGES = {

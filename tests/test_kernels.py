@@ -41,6 +41,7 @@ from abs_bench.kernels import (
 )
 from abs_bench.params import ActuatorParams, ObserverParams, VehicleParams
 from ecu_app import ukf as ukf_mod
+from ecu_app import ukf_kernels
 
 VP = VehicleParams()
 VPK = pack_vehicle(VP)
@@ -176,13 +177,13 @@ def test_cholesky_kernel_equals_numpy_and_reports_indefinite() -> None:
     A = rng.standard_normal((6, 6))
     P = A @ A.T + 0.1 * np.eye(6)
     L = np.full((6, 6), np.nan)
-    assert ukf_mod.cholesky_lower(P, 6.0, L)
+    assert ukf_kernels.cholesky_lower(P, 6.0, L)
     np.testing.assert_allclose(L, np.linalg.cholesky(6.0 * P), rtol=1e-12, atol=1e-14)
     assert np.all(np.triu(L, 1) == 0.0)
     P[2, 2] = -1.0
-    assert not ukf_mod.cholesky_lower(P, 6.0, L)
+    assert not ukf_kernels.cholesky_lower(P, 6.0, L)
     P[2, 2] = np.nan
-    assert not ukf_mod.cholesky_lower(P, 6.0, L)
+    assert not ukf_kernels.cholesky_lower(P, 6.0, L)
 
 
 ENTRY_POINTS = {
@@ -194,7 +195,7 @@ ENTRY_POINTS = {
         "observer_g",
         "observer_g_into",
     ),
-    "ecu_app.ukf": ("ukf_step", "ukf_predict", "ukf_update"),
+    "ecu_app.ukf_kernels": ("ukf_step", "ukf_predict", "ukf_update"),
 }
 
 
@@ -228,7 +229,7 @@ def test_filter_propagates_with_exactly_the_shared_f() -> None:
     x, P = f.x, f.P
     chi = np.empty((ukf_mod.N_SIGMA, 6))
     cfg = ukf_mod.pack_config(op, (0.0, 0.0))
-    assert ukf_mod.draw_sigma_points(x, P, cfg, np.empty((6, 6)), chi)
+    assert ukf_kernels.draw_sigma_points(x, P, cfg, np.empty((6, 6)), chi)
     f.predict(450.0)
     lo, hi = ukf_mod.state_bounds(op)
     expected = [np.clip(observer_f(row, 450.0, VPK, op.dt_s, 2), lo, hi) for row in chi]
@@ -237,14 +238,14 @@ def test_filter_propagates_with_exactly_the_shared_f() -> None:
 
 def test_a_changed_kernels_file_recompiles_the_filter() -> None:
     """numba's cache misses edits in other files (numba #1833); the hash stamp catches them."""
-    cache_dir = ukf_mod.ukf_step.stats.cache_path
+    cache_dir = ukf_kernels.ukf_step.stats.cache_path
     if cache_dir is None:
         pytest.skip("numba caching is off")
-    stamp = Path(cache_dir) / ukf_mod._STAMP_NAME
-    ukf_mod.refresh_stale_cache(force=True)
-    assert not ukf_mod.refresh_stale_cache(force=True)  # up to date: nothing to do
+    stamp = Path(cache_dir) / ukf_kernels._STAMP_NAME
+    ukf_kernels.refresh_stale_cache(force=True)
+    assert not ukf_kernels.refresh_stale_cache(force=True)  # up to date: nothing to do
     good = stamp.read_text()
     stamp.write_text("0" * 64 + "\n")  # as after an edit of abs_bench/kernels.py
-    assert ukf_mod.refresh_stale_cache(force=True)
+    assert ukf_kernels.refresh_stale_cache(force=True)
     assert stamp.read_text() == good
     assert ukf_mod.warm_up() > 0.0  # and the recompiled filter runs
