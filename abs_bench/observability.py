@@ -21,7 +21,8 @@ Per window it reports the singular values, the condition number, the numerical r
 relative tolerance (structural) and against an absolute noise floor (what one window of noisy
 data resolves), the least observable direction as a unit combination of the scaled states,
 and whether the window lies near the paper's eq. 29 singularity (:func:`eq29_denominator`).
-The mathematics is in :mod:`abs_bench.observability_core` (re-exported here), the figure in
+The mathematics is in :mod:`abs_bench.observability_core` and the trajectory in
+:mod:`abs_bench.observability_trajectory` (both re-exported here), the figure in
 :mod:`abs_bench.observability_plot`; this module is the run-folder side: reading
 ``truth.csv``, ``observability.csv``, the summary entry and the six-scenario table.
 """
@@ -44,7 +45,6 @@ from .observability_core import (
     Options,
     Result,
     StateScale,
-    Trajectory,
     _rows,
     analyse_trajectory,
     ecu_functions,
@@ -53,9 +53,9 @@ from .observability_core import (
     eq29_denominator,
     observability_matrices,
     scaled_jacobians,
-    trajectory_from_columns,
     window_starts,
 )
+from .observability_trajectory import Trajectory, trajectory_from_columns
 from .params import ObserverParams
 from .rundir import SUMMARY_JSON, TRUTH_CSV, read_summary, write_summary
 

@@ -8,7 +8,7 @@ on the result type without an import cycle. The module docstring of
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Mapping
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -16,8 +16,8 @@ from numba import njit
 
 from . import kernels
 from .errors import ConfigError, DataError
-from .params import ObserverParams, VehicleParams
-from .rundir import TRUTH_CSV
+from .observability_trajectory import Trajectory
+from .params import ObserverParams
 
 STATE_NAMES = ("omega", "v_x", "v_x_dot", "z", "theta", "sigma0")
 """Observer state order, eq. 18."""
@@ -224,90 +224,6 @@ def ecu_model(params: ObserverParams | None = None) -> DiscreteModel:
     )
 
 
-# ---------------------------------------------------------------------------- the trajectory
-
-
-@dataclass(frozen=True)
-class Trajectory:
-    """The true trajectory in the observer's coordinates, one row per plant cycle.
-
-    ``u[k]`` is the torque the ECU's model used for the step from row k to row k+1.
-    ``v_x_err`` and ``theta_err`` are estimate minus truth where an estimate frame arrived
-    (NaN elsewhere).
-    """
-
-    t_s: np.ndarray
-    x: np.ndarray
-    u: np.ndarray
-    abs_active: np.ndarray
-    v_x_err: np.ndarray
-    theta_err: np.ndarray
-    fallback: np.ndarray
-    jumps: tuple[tuple[float, float], ...] = ()
-    vehicle: VehicleParams = field(default_factory=VehicleParams)
-
-    def __post_init__(self) -> None:
-        n = self.t_s.shape[0]
-        if self.x.shape != (n, N_STATE) or self.u.shape != (n,):
-            raise DataError(
-                f"trajectory: {n} times need x of shape ({n}, {N_STATE}) and u of shape ({n},), "
-                f"got {self.x.shape} and {self.u.shape}"
-            )
-        if n < 2 or not (np.isfinite(self.x).all() and np.isfinite(self.u).all()):
-            raise DataError("trajectory: needs at least 2 rows of finite states and torques")
-
-    @property
-    def dt_s(self) -> float:
-        return float(np.median(np.diff(self.t_s)))
-
-
-def trajectory_from_columns(
-    cols: Mapping[str, np.ndarray],
-    jumps: tuple[tuple[float, float], ...] = (),
-    vehicle: VehicleParams | None = None,
-    cmd_source: np.ndarray | None = None,
-) -> Trajectory:
-    """The trajectory from ``truth.csv`` columns (``abs_bench.rundir.COLUMNS`` names).
-
-    The torque is ``torque_cmd_Nm``: in ECU cycle k the UKF predicts with ``last_torque``, the
-    ECU's own quantised command of cycle k-1 (``ecu_app.core``), and the plant's row k-1
-    records that command as ``torque_cmd_Nm`` (the command that answered cycle k-1). So
-    ``torque_cmd_Nm[k]`` drives the model from row k to k+1. ``torque_applied_Nm`` is what the
-    plant got after the driver cap and the actuator's rate limit; the ECU never sees it, and
-    during the ramp-in the two differ by up to a rate-limit step.
-    """
-    need = ("t_s", "omega_radps", "v_x_mps", "a_x_mps2", "z_m", "theta", "sigma0_per_m")
-    missing = [c for c in (*need, "torque_cmd_Nm") if c not in cols]
-    if missing:
-        raise DataError(f"{TRUTH_CSV}: missing columns {', '.join(missing)}")
-    t = np.asarray(cols["t_s"], dtype=float)
-    x = np.column_stack([np.asarray(cols[c], dtype=float) for c in need[1:]])
-    n = t.shape[0]
-
-    def col(name: str, default: float) -> np.ndarray:
-        return np.asarray(cols[name], dtype=float) if name in cols else np.full(n, default)
-
-    fresh = col("est_fresh", 0.0) > 0.5
-    v_err = np.where(fresh, col("vx_hat_mps", math.nan) - x[:, 1], math.nan)
-    th_err = np.where(fresh, col("theta_hat", math.nan) - x[:, 4], math.nan)
-    fallback = (
-        np.asarray(cmd_source == "driver_fallback", dtype=bool)
-        if cmd_source is not None
-        else np.zeros(n, dtype=bool)
-    )
-    return Trajectory(
-        t_s=t,
-        x=x,
-        u=np.nan_to_num(col("torque_cmd_Nm", 0.0)),
-        abs_active=col("abs_active", 0.0) > 0.5,
-        v_x_err=v_err,
-        theta_err=th_err,
-        fallback=fallback,
-        jumps=tuple(jumps),
-        vehicle=vehicle or VehicleParams(),
-    )
-
-
 # ---------------------------------------------------------------------------- eq. 29
 
 
@@ -502,31 +418,11 @@ def analyse_trajectory(
     stride = _rows(opt.stride_ms, dt)
     starts = window_starts(traj.t_s.shape[0], window, stride)
     F, G = scaled_jacobians(model, traj.x, traj.u, scale, opt.jac_step)
-    Ob = observability_matrices(F, G, starts, window)
-    _, s, Vt = np.linalg.svd(Ob, full_matrices=False)
-    s_max = s[:, 0]
-    s_min = s[:, -1]
-    with np.errstate(divide="ignore"):
-        cond = np.where(s_min > 0.0, s_max / np.where(s_min > 0.0, s_min, 1.0), np.inf)
-    rank = (s >= opt.tol * s_max[:, None]).sum(axis=1)
-    noise_rank = (s >= opt.noise_floor).sum(axis=1)
-    direction = Vt[:, -1, :].copy()
-    big = np.argmax(np.abs(direction), axis=1)
-    sign = np.sign(direction[np.arange(direction.shape[0]), big])
-    direction *= np.where(sign == 0.0, 1.0, sign)[:, None]
-    with np.errstate(divide="ignore"):
-        inv_s2 = np.where(s > 0.0, 1.0 / np.where(s > 0.0, s, 1.0) ** 2, np.inf)
-    # [(O^T O)^-1]_jj = sum_i V_ji^2 / s_i^2, V = Vt^T
-    var = np.einsum("wij,wi->wj", Vt**2, inv_s2)
-    info = 1.0 / np.sqrt(var)
-
+    s, cond, rank, noise_rank, direction, big, info = _svd_measures(
+        observability_matrices(F, G, starts, window), opt
+    )
     W = empirical_gramians(model, traj.x, traj.u, starts, window, scale, opt.gramian_step)
-    ev = np.linalg.eigvalsh(0.5 * (W + np.transpose(W, (0, 2, 1))))[:, ::-1]
-    gsv = np.sqrt(np.clip(ev, 0.0, None))
-    with np.errstate(divide="ignore"):
-        gcond = np.where(
-            gsv[:, -1] > 0.0, gsv[:, 0] / np.where(gsv[:, -1] > 0, gsv[:, -1], 1), np.inf
-        )
+    gsv, gcond = _gramian_measures(W)
 
     d29 = eq29_denominator(traj)
     csum = np.concatenate(([0.0], np.cumsum(d29 * d29)))
@@ -552,3 +448,40 @@ def analyse_trajectory(
         state_names=model.state_names,
         scenario=scenario,
     )
+
+
+def _svd_measures(
+    Ob: np.ndarray, opt: Options
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Per window, from the SVD of the observability matrix: singular values, condition, rank,
+    rank above the noise floor, the weakest direction (sign fixed), its largest state, and the
+    information per state ``1/sqrt([(O^T O)^-1]_jj)``."""
+    _, s, Vt = np.linalg.svd(Ob, full_matrices=False)
+    s_max = s[:, 0]
+    s_min = s[:, -1]
+    with np.errstate(divide="ignore"):
+        cond = np.where(s_min > 0.0, s_max / np.where(s_min > 0.0, s_min, 1.0), np.inf)
+    rank = (s >= opt.tol * s_max[:, None]).sum(axis=1)
+    noise_rank = (s >= opt.noise_floor).sum(axis=1)
+    direction = Vt[:, -1, :].copy()
+    big = np.argmax(np.abs(direction), axis=1)
+    sign = np.sign(direction[np.arange(direction.shape[0]), big])
+    direction *= np.where(sign == 0.0, 1.0, sign)[:, None]
+    with np.errstate(divide="ignore"):
+        inv_s2 = np.where(s > 0.0, 1.0 / np.where(s > 0.0, s, 1.0) ** 2, np.inf)
+    # [(O^T O)^-1]_jj = sum_i V_ji^2 / s_i^2, V = Vt^T
+    var = np.einsum("wij,wi->wj", Vt**2, inv_s2)
+    info = 1.0 / np.sqrt(var)
+    return s, cond, rank, noise_rank, direction, big, info
+
+
+def _gramian_measures(W: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per window, the empirical Gramian's singular values (sqrt of its eigenvalues) and
+    their condition."""
+    ev = np.linalg.eigvalsh(0.5 * (W + np.transpose(W, (0, 2, 1))))[:, ::-1]
+    gsv = np.sqrt(np.clip(ev, 0.0, None))
+    with np.errstate(divide="ignore"):
+        gcond = np.where(
+            gsv[:, -1] > 0.0, gsv[:, 0] / np.where(gsv[:, -1] > 0, gsv[:, -1], 1), np.inf
+        )
+    return gsv, gcond
