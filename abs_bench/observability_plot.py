@@ -128,16 +128,10 @@ def _mark(axes: Sequence[Axes], result: Result) -> None:
         axes[0].plot([], [], " ", label="no window near the eq. 29 singularity")
 
 
-def write_figure(run_dir: Path, result: Result) -> Path:
-    """Draw the figure (1600 x 1200 px) into ``run_dir``; returns its path."""
-    tr = result.trajectory
-    opt = result.options
+def _condition_panel(ax: Axes, result: Result) -> None:
+    """The condition numbers of O and of the empirical Gramian, with the rank threshold."""
     t = result.t_mid
-    fig = _figure(PAGE_SIZE_IN)
-    axes = fig.subplots(5, 1, sharex=True, height_ratios=(1.0, 1.0, 1.0, 0.8, 0.8))
-    names = result.state_names
-
-    ax = axes[0]
+    opt = result.options
     ax.semilogy(t, result.cond, color="C0", lw=1.4, label="condition number of O (Jacobians)")
     ax.semilogy(
         t,
@@ -156,10 +150,13 @@ def write_figure(run_dir: Path, result: Result) -> Path:
     )
     ax.set_ylabel("condition number [-]")
 
-    ax = axes[1]
+
+def _singular_value_panel(ax: Axes, result: Result) -> None:
+    """The smallest and largest singular values of O and the information on v_x."""
+    t = result.t_mid
     ax.semilogy(t, result.sv[:, -1], color="C0", lw=1.4, label="smallest singular value of O")
     ax.semilogy(t, result.sv[:, 0], color="0.5", lw=1.0, label="largest singular value of O")
-    vx = names.index("v_x")
+    vx = result.state_names.index("v_x")
     ax.semilogy(
         t,
         result.info[:, vx],
@@ -170,10 +167,13 @@ def write_figure(run_dir: Path, result: Result) -> Path:
     ax.axhline(1.0, color="k", ls=":", lw=0.8, label="1: one window pins it to one nominal range")
     ax.set_ylabel("singular value [noise std\nper nominal range]")
 
-    ax = axes[2]
+
+def _direction_panel(ax: Axes, result: Result) -> None:
+    """The least observable direction as each state's share."""
+    names = result.state_names
     share = result.direction**2
     ax.stackplot(
-        t,
+        result.t_mid,
         share.T,
         colors=[_STATE_COLOUR.get(n, "0.5") for n in names],
         labels=[f"{_STATE_LABEL.get(n, n)}" for n in names],
@@ -182,6 +182,16 @@ def write_figure(run_dir: Path, result: Result) -> Path:
     ax.set_ylim(0.0, 1.0)
     ax.set_ylabel("least observable\ndirection: share\nof each state [-]")
 
+
+def write_figure(run_dir: Path, result: Result) -> Path:
+    """Draw the figure (1600 x 1200 px) into ``run_dir``; returns its path."""
+    tr = result.trajectory
+    opt = result.options
+    fig = _figure(PAGE_SIZE_IN)
+    axes = fig.subplots(5, 1, sharex=True, height_ratios=(1.0, 1.0, 1.0, 0.8, 0.8))
+    _condition_panel(axes[0], result)
+    _singular_value_panel(axes[1], result)
+    _direction_panel(axes[2], result)
     _error_panel(axes[3], tr.t_s, tr.v_x_err, "C3", "v_x estimate - truth (ECU)", "m/s")
     axes[3].set_ylabel("v_x error [m/s]")
     _error_panel(axes[4], tr.t_s, tr.theta_err, "C2", "theta estimate - truth (ECU)", "")
