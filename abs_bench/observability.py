@@ -236,20 +236,8 @@ def summary_entry(result: Result) -> dict[str, Any]:
     vx_info = result.info[:, vx]
     vx_err, _ = window_errors(result)
     late = np.flatnonzero(result.t_start >= SKIP_S)
-    n_smooth = max(1, int(round(SMOOTH_S * 1e3 / opt.stride_ms)))
-    i_min: int | None = None
-    i_err: int | None = None
-    rho: float | None = None
-    if late.size:
-        smooth = _smoothed_log(vx_info[late], n_smooth)
-        i_min = int(late[int(np.argmin(smooth))])
-        err = vx_err[late]
-        if np.isfinite(err).any():
-            i_err = int(late[int(np.nanargmax(np.where(np.isfinite(err), err, -np.inf)))])
-        rho = _spearman(vx_info[late], err)
-
-    def f(v: Any) -> float | None:
-        return None if v is None or not math.isfinite(float(v)) else float(v)
+    i_min, i_err, rho = _vx_late(vx_info, vx_err, late, opt.stride_ms)
+    f = _finite_or_none
 
     def at(i: int | None) -> float | None:
         return None if i is None else float(result.t_start[i])
@@ -278,6 +266,29 @@ def summary_entry(result: Result) -> dict[str, Any]:
         "t_vx_err_max_s": at(i_err),
         "spearman_vx_info_vs_error": rho,
     }
+
+
+def _vx_late(
+    vx_info: np.ndarray, vx_err: np.ndarray, late: np.ndarray, stride_ms: float
+) -> tuple[int | None, int | None, float | None]:
+    """Over the ``late`` windows: where the smoothed v_x information is lowest, where the v_x
+    error is largest, and their rank correlation (None where there is nothing to take)."""
+    n_smooth = max(1, int(round(SMOOTH_S * 1e3 / stride_ms)))
+    i_min: int | None = None
+    i_err: int | None = None
+    rho: float | None = None
+    if late.size:
+        smooth = _smoothed_log(vx_info[late], n_smooth)
+        i_min = int(late[int(np.argmin(smooth))])
+        err = vx_err[late]
+        if np.isfinite(err).any():
+            i_err = int(late[int(np.nanargmax(np.where(np.isfinite(err), err, -np.inf)))])
+        rho = _spearman(vx_info[late], err)
+    return i_min, i_err, rho
+
+
+def _finite_or_none(v: Any) -> float | None:
+    return None if v is None or not math.isfinite(float(v)) else float(v)
 
 
 def write_outputs(run_dir: Path, result: Result, plot: bool = True) -> list[Path]:

@@ -285,19 +285,7 @@ class StreamingCompare:
             verdict = IDENTICAL
         else:
             verdict = WITHIN_TOLERANCE
-        worst: dict[str, dict[str, Any]] = {}
-        for n, stats in self._stats.items():
-            for sig, st in stats.items():
-                if st.n == 0:
-                    continue
-                worst[sig] = {
-                    "message": n,
-                    "max_abs_diff": _round(max(st.max_abs, 0.0)),
-                    "rms_diff": _round(math.sqrt(st.sum_sq / st.n)),
-                    **(st.at or {}),
-                    "tolerance": st.limit,
-                    "exceeded": st.exceeded,
-                }
+        worst = self._worst()
         per_message = {
             n: {
                 "recorded": recorded.counts[n],
@@ -332,6 +320,23 @@ class StreamingCompare:
             "window_cycles": self.window,
             "peak_frames_held": self.peak_pending,
         }
+
+    def _worst(self) -> dict[str, dict[str, Any]]:
+        """Per signal compared: the largest and RMS difference, where, and the tolerance."""
+        worst: dict[str, dict[str, Any]] = {}
+        for n, stats in self._stats.items():
+            for sig, st in stats.items():
+                if st.n == 0:
+                    continue
+                worst[sig] = {
+                    "message": n,
+                    "max_abs_diff": _round(max(st.max_abs, 0.0)),
+                    "rms_diff": _round(math.sqrt(st.sum_sq / st.n)),
+                    **(st.at or {}),
+                    "tolerance": st.limit,
+                    "exceeded": st.exceeded,
+                }
+        return worst
 
 
 def _excluded(codec: Codec) -> dict[str, str]:
