@@ -228,6 +228,31 @@ def _unknown_interface(name: str) -> str:
     )
 
 
+def _merged(cfg: BusConfig, given: dict[str, Any]) -> tuple[dict[str, Any], str]:
+    """The command line's bus settings merged with python-can's config, and where they came
+    from (for the report)."""
+    if cfg.ignore_config:
+        return dict(given), "command line, python-can config ignored"
+    _check_config_sources(cfg.context)
+    try:
+        merged = _load_config(given, cfg.context)
+    except can.CanInterfaceNotImplementedError as e:
+        if "None" not in str(e):
+            raise ConfigError(f"bad python-can configuration: {e}") from e
+        # nothing names an interface: python-can gives up, the bench uses its default
+        merged = _load_config({**given, "interface": DEFAULT_INTERFACE}, cfg.context)
+        merged["interface"] = None
+    from_file = {k for k in merged if k not in given and merged.get(k) is not None}
+    source = (
+        "command line"
+        if not from_file
+        else "command line + python-can config/CAN_* variables ("
+        + ", ".join(sorted(from_file))
+        + ")"
+    )
+    return merged, source
+
+
 def resolve(cfg: BusConfig) -> ResolvedBus:
     """Merge CLI options with python-can's config sources and apply the bench default."""
     if cfg.interface and cfg.interface not in can.VALID_INTERFACES:
@@ -243,27 +268,7 @@ def resolve(cfg: BusConfig) -> ResolvedBus:
         given["channel"] = cfg.channel
     if cfg.bitrate is not None:
         given["bitrate"] = cfg.bitrate
-    if cfg.ignore_config:
-        merged = dict(given)
-        source = "command line, python-can config ignored"
-    else:
-        _check_config_sources(cfg.context)
-        try:
-            merged = _load_config(given, cfg.context)
-        except can.CanInterfaceNotImplementedError as e:
-            if "None" not in str(e):
-                raise ConfigError(f"bad python-can configuration: {e}") from e
-            # nothing names an interface: python-can gives up, the bench uses its default
-            merged = _load_config({**given, "interface": DEFAULT_INTERFACE}, cfg.context)
-            merged["interface"] = None
-        from_file = {k for k in merged if k not in given and merged.get(k) is not None}
-        source = (
-            "command line"
-            if not from_file
-            else "command line + python-can config/CAN_* variables ("
-            + ", ".join(sorted(from_file))
-            + ")"
-        )
+    merged, source = _merged(cfg, given)
     interface = merged.pop("interface", None)
     if interface is None:
         interface = DEFAULT_INTERFACE
