@@ -80,6 +80,14 @@ def add_subparser(subparsers: Any) -> None:
         "timing and record what answers.",
         epilog=_verdict_epilog(),
     )
+    _add_replay_args(p)
+    _add_onto_bus_args(p)
+    add_bus_args(p)
+    p.set_defaults(func=cmd_replay)
+
+
+def _add_replay_args(p: argparse.ArgumentParser) -> None:
+    """The trace, the output folder and how the regression compares (in ``--help`` order)."""
     p.add_argument("trace", metavar="TRACE", help="trace file, e.g. runs/<run>/trace.log")
     p.add_argument(
         "--out", help="folder for the report and CSVs (default: a new folder under runs/)"
@@ -129,9 +137,6 @@ def add_subparser(subparsers: Any) -> None:
         default=3.0,
         help="the ECU's receive timeout factor; use the recording's (default 3)",
     )
-    _add_onto_bus_args(p)
-    add_bus_args(p)
-    p.set_defaults(func=cmd_replay)
 
 
 def _add_onto_bus_args(p: argparse.ArgumentParser) -> None:
