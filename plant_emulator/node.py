@@ -318,20 +318,7 @@ class PlantNode:
                 "realtime_factor": (
                     round(cycles * self.dt / wall_s, 3) if finite and wall_s > 0 else None
                 ),
-                "timing": {
-                    "plant": {
-                        **s.report(),
-                        "process": self.process,
-                        "own_echo": port.echo_report(wall_s if finite else None),
-                    },
-                    "bus_load": bus_load_report(
-                        port.meter,
-                        dbc.predicted_bus_load(
-                            self.codec.db, self.resolved.bitrate, s.ecu_strategy or "ukf"
-                        ),
-                    ),
-                    "bus_load_time_base": "simulated" if self.lockstep else "wall",
-                },
+                "timing": self._timing(wall_s if finite else None),
                 "faults": {"plant": self.faults.summary() if self.faults else None},
                 "frames_received": port.received,
                 "foreign_own_id_frames": port.foreign_own_ids,
@@ -343,3 +330,22 @@ class PlantNode:
             }
         )
         return realtime.with_verdict(res)
+
+    def _timing(self, wall_s: float | None) -> dict[str, Any]:
+        """The summary's ``timing``: the plant session's report, its own echo, the bus load."""
+        s, port = self.session, self.port
+        assert port.meter is not None
+        return {
+            "plant": {
+                **s.report(),
+                "process": self.process,
+                "own_echo": port.echo_report(wall_s),
+            },
+            "bus_load": bus_load_report(
+                port.meter,
+                dbc.predicted_bus_load(
+                    self.codec.db, self.resolved.bitrate, s.ecu_strategy or "ukf"
+                ),
+            ),
+            "bus_load_time_base": "simulated" if self.lockstep else "wall",
+        }
