@@ -12,7 +12,6 @@ and faults, and the metrics equal the bus run's.
 
 from __future__ import annotations
 
-import math
 import time
 from collections import deque
 from collections.abc import Sequence
@@ -22,7 +21,7 @@ from typing import Any
 
 import can
 
-from abs_bench import __version__, dbc, rundir
+from abs_bench import dbc, rundir
 from abs_bench import faults as faults_mod
 from abs_bench.codec import Codec
 from abs_bench.errors import BusTimeoutError, ConfigError
@@ -243,66 +242,31 @@ class InProcessLoop:
         t_wall: float,
         aborted: str | None = None,
     ) -> dict[str, Any]:
-        """The plant node's summary, merged with the ECU's report as ``sil`` merges it.
-
-        DUPLICATE of ``PlantNode._summary`` (minus the bus fields): to be replaced by a shared
-        ``rundir.plant_summary(session, ...)`` once the lead factors it out of the plant node.
-        """
-        s, scn = self.plant, self.scn
-        tm = s.timing
-        cycles = len(rows)
-        res: dict[str, Any] = {
-            "scenario": scn.name,
-            "mode": "lockstep",
-            "strategy": s.ecu_strategy,
-            "interface": INTERFACE,
-            "channel": None,
-            "bitrate": BITRATE,
-            "seed": scn.seed,
-            "run_id": s.run_id,
-            "aborted": aborted,
+        """The plant's summary (``PlantSession.summary``, as the node writes it), merged with
+        the ECU's report as ``sil`` merges it."""
+        s = self.plant
+        timing = {
+            "plant": s.report(),
+            "bus_load": (
+                bus_load_report(
+                    self.meter,
+                    dbc.predicted_bus_load(self.codec.db, BITRATE, s.ecu_strategy or "ukf"),
+                )
+                if self.opt.meter_bus
+                else None
+            ),
+            "bus_load_time_base": "simulated",
         }
-        res.update(
-            rundir.run_metrics(
-                rows, scn.sigma0, [st.t_s for st in scn.theta_steps], scn.stop_speed_mps
-            )
-        )
-        res.update(
-            {
-                "cycles": cycles,
-                # a deadline miss is a cycle whose command came late or not at all
-                "deadline_misses": tm.late + tm.missing,
-                "late": tm.late,
-                "missing": tm.missing,
-                "deadline_miss_share": (tm.late + tm.missing) / cycles if cycles else None,
-                "fallback_cycles": tm.fallback_cycles,
-                "wall_time_s": round(wall_s, 3),
-                "realtime_factor": (
-                    round(cycles * s.dt / wall_s, 3)
-                    if math.isfinite(wall_s) and wall_s > 0
-                    else None
-                ),
-                "timing": {
-                    "plant": s.report(),
-                    "bus_load": (
-                        bus_load_report(
-                            self.meter,
-                            dbc.predicted_bus_load(self.codec.db, BITRATE, s.ecu_strategy or "ukf"),
-                        )
-                        if self.opt.meter_bus
-                        else None
-                    ),
-                    "bus_load_time_base": "simulated",
-                },
-                "faults": {"plant": self.plant_faults.summary() if self.plant_faults else None},
-                "frames_received": self.frames_to_plant,
-                "foreign_own_id_frames": 0,
-                "error_frames": 0,
-                "decode_errors": s.decode_errors,
-                "started_at_unix": round(t_wall, 3),
-                "software": {"abs_bench": __version__, "python-can": can.__version__},
-                "scenario_definition": scn.to_dict(),
-            }
+        res = s.summary(
+            rows,
+            mode="lockstep",
+            bus=(INTERFACE, None, BITRATE),
+            timing=timing,
+            faults=self.plant_faults.summary() if self.plant_faults else None,
+            frames=(self.frames_to_plant, 0, 0),
+            wall_s=wall_s,
+            t_start_wall=t_wall,
+            aborted=aborted,
         )
         ecu_rep = {
             **self.ecu.report(),

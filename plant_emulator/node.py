@@ -29,7 +29,7 @@ from typing import Any, TextIO
 import can
 from tqdm import tqdm
 
-from abs_bench import __version__, dbc, kernels, realtime, rundir
+from abs_bench import dbc, kernels, realtime, rundir
 from abs_bench.bus import ResolvedBus
 from abs_bench.codec import Codec
 from abs_bench.errors import BusError, BusTimeoutError
@@ -284,50 +284,18 @@ class PlantNode:
     def _summary(
         self, rows: list[tuple[Any, ...]], wall_s: float, t_start_wall: float, aborted: str | None
     ) -> dict[str, Any]:
-        s, scn, port = self.session, self.scn, self.port
-        tm = s.timing
-        cycles = len(rows)
-        res: dict[str, Any] = {
-            "scenario": scn.name,
-            "mode": self.opt.mode,
-            "strategy": s.ecu_strategy,
-            "interface": self.resolved.interface,
-            "channel": self.resolved.channel,
-            "bitrate": self.resolved.bitrate,
-            "seed": scn.seed,
-            "run_id": self.run_id,
-            "aborted": aborted,
-        }
-        res.update(
-            rundir.run_metrics(
-                rows, scn.sigma0, [st.t_s for st in scn.theta_steps], scn.stop_speed_mps
-            )
-        )
+        port, r = self.port, self.resolved
         finite = math.isfinite(wall_s)
-        assert port.meter is not None
-        res.update(
-            {
-                "cycles": cycles,
-                # a deadline miss is a cycle whose command came late or not at all
-                "deadline_misses": tm.late + tm.missing,
-                "late": tm.late,
-                "missing": tm.missing,
-                "deadline_miss_share": (tm.late + tm.missing) / cycles if cycles else None,
-                "fallback_cycles": tm.fallback_cycles,
-                "wall_time_s": round(wall_s, 3) if finite else None,
-                "realtime_factor": (
-                    round(cycles * self.dt / wall_s, 3) if finite and wall_s > 0 else None
-                ),
-                "timing": self._timing(wall_s if finite else None),
-                "faults": {"plant": self.faults.summary() if self.faults else None},
-                "frames_received": port.received,
-                "foreign_own_id_frames": port.foreign_own_ids,
-                "error_frames": port.error_frames,
-                "decode_errors": s.decode_errors,
-                "started_at_unix": round(t_start_wall, 3),
-                "software": {"abs_bench": __version__, "python-can": can.__version__},
-                "scenario_definition": scn.to_dict(),
-            }
+        res = self.session.summary(
+            rows,
+            mode=self.opt.mode,
+            bus=(r.interface, r.channel, r.bitrate),
+            timing=self._timing(wall_s if finite else None),
+            faults=self.faults.summary() if self.faults else None,
+            frames=(port.received, port.foreign_own_ids, port.error_frames),
+            wall_s=wall_s,
+            t_start_wall=t_start_wall,
+            aborted=aborted,
         )
         return realtime.with_verdict(res)
 

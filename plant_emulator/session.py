@@ -25,7 +25,7 @@ from typing import Any
 
 import can
 
-from abs_bench import dbc
+from abs_bench import __version__, dbc, rundir
 from abs_bench.codec import Codec, Decoded
 from abs_bench.errors import BusConflictError, FrameDecodeError
 from abs_bench.port import own_frame_ids
@@ -417,6 +417,69 @@ class PlantSession:
     def final_row(self) -> tuple[Any, ...]:
         """The final state (v_x below the stop speed) that closes the record."""
         return self.row(self.core.driver_demand_next(), "end")
+
+    def summary(
+        self,
+        rows: list[tuple[Any, ...]],
+        *,
+        mode: str,
+        bus: tuple[str, str | None, int],
+        timing: dict[str, Any],
+        faults: dict[str, Any] | None,
+        frames: tuple[int, int, int],
+        wall_s: float,
+        t_start_wall: float,
+        aborted: str | None,
+    ) -> dict[str, Any]:
+        """``summary.json`` as the plant writes it, for the bus node and the in-process loop.
+
+        ``bus`` is (interface, channel, bit rate); ``frames`` is (received, frames of our own
+        messages from another node, error frames); ``timing`` the node's timing section.
+        """
+        scn, tm = self.scn, self.timing
+        cycles = len(rows)
+        res: dict[str, Any] = {
+            "scenario": scn.name,
+            "mode": mode,
+            "strategy": self.ecu_strategy,
+            "interface": bus[0],
+            "channel": bus[1],
+            "bitrate": bus[2],
+            "seed": scn.seed,
+            "run_id": self.run_id,
+            "aborted": aborted,
+        }
+        res.update(
+            rundir.run_metrics(
+                rows, scn.sigma0, [st.t_s for st in scn.theta_steps], scn.stop_speed_mps
+            )
+        )
+        finite = math.isfinite(wall_s)
+        res.update(
+            {
+                "cycles": cycles,
+                # a deadline miss is a cycle whose command came late or not at all
+                "deadline_misses": tm.late + tm.missing,
+                "late": tm.late,
+                "missing": tm.missing,
+                "deadline_miss_share": (tm.late + tm.missing) / cycles if cycles else None,
+                "fallback_cycles": tm.fallback_cycles,
+                "wall_time_s": round(wall_s, 3) if finite else None,
+                "realtime_factor": (
+                    round(cycles * self.dt / wall_s, 3) if finite and wall_s > 0 else None
+                ),
+                "timing": timing,
+                "faults": {"plant": faults},
+                "frames_received": frames[0],
+                "foreign_own_id_frames": frames[1],
+                "error_frames": frames[2],
+                "decode_errors": self.decode_errors,
+                "started_at_unix": round(t_start_wall, 3),
+                "software": {"abs_bench": __version__, "python-can": can.__version__},
+                "scenario_definition": scn.to_dict(),
+            }
+        )
+        return res
 
     def report(self) -> dict[str, Any]:
         """The plant's timing and supervision section of the summary."""
