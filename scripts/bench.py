@@ -463,7 +463,7 @@ def own_echo_cost(n: int = 2000) -> dict[str, Any]:
         got = 0
         for _ in range(n // 100):
             for _ in range(100):
-                bus.send(ws)
+                p.put(ws)  # through the port, which matches the echoes by content
             time.sleep(0.005)
             while p.recv(0.0) is not None:
                 got += 1

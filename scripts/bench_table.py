@@ -110,6 +110,15 @@ def rows(b: dict[str, Any]) -> list[Row]:
         lambda: f"{fmin:.1f}× / {fmed:.1f}×",
         lambda: fmin >= 5,
     )
+    cold, warm = get(b, "compile.cold.warm_up_s"), get(b, "compile.warm.warm_up_s")
+    out.append(
+        (
+            "kernel compile at start-up: first start / warm numba cache",
+            "—",
+            f"{cold:.2f} / {warm:.2f} s" if _all(cold, warm) else "not measured",
+            None,
+        )
+    )
     ready = get(b, "ecu_start.ready_after_start_s")
     row(
         "ECU ready after start, warm cache",
