@@ -17,6 +17,7 @@ import sys
 import tempfile
 import time
 import traceback
+from dataclasses import fields
 from pathlib import Path
 from typing import Any
 
@@ -27,20 +28,12 @@ from abs_bench import rundir
 from abs_bench import scenario as scn_mod
 from abs_bench.codec import Codec
 from abs_bench.errors import AbsBenchError
+from abs_bench.metrics import RunMetrics
 
 from .spec import to_toml
 
-METRICS = (
-    "stopping_distance_m",
-    "stopping_time_s",
-    "vx_error_rms_mps",
-    "vx_error_max_mps",
-    "theta_settle_s",
-    "theta_settle_after_jump_s",
-    "sigma0_final_error_pct",
-    "lock_fraction",
-    "peak_slip",
-)
+# the SPEC 6 metrics, named once in abs_bench.metrics.RunMetrics
+METRICS = tuple(f.name for f in fields(RunMetrics))
 COUNTS = ("cycles", "deadline_misses", "late", "missing", "fallback_cycles")
 DIAGNOSTICS = ("vx_bias_mps", "slip_shortfall")
 """Why a run did what it did, from its truth rows (campaign columns, not in summary.json):

@@ -23,7 +23,6 @@ from ..protocol import STRATEGIES
 from ..replay import (
     EXIT_CODES,
     BusTarget,
-    OntoBusResult,
     ReplayOutput,
     ReplayResult,
     SessionFactory,
@@ -234,7 +233,7 @@ def cmd_replay(a: argparse.Namespace) -> int:
     progress = _Progress() if not a.onto_bus else None
     try:
         if not a.onto_bus:
-            res: ReplayResult | OntoBusResult = replay(
+            res: ReplayResult = replay(
                 trace,
                 session_factory=ecu_session_factory(a.timeout_factor),
                 strategy=a.strategy,
@@ -283,7 +282,7 @@ def _check_map(trace: Path, mapping: dict[str, str]) -> None:
 
 def _cmd_onto_bus(
     a: argparse.Namespace, trace: Path, output: ReplayOutput, tol: Tolerance, codec: Codec
-) -> OntoBusResult:
+) -> ReplayResult:
     cfg = bus_config(a)
     mapping = parse_map(a.map)
     opened: dict[str, BusTarget] = {}

@@ -34,7 +34,7 @@ from .regression import (
     detect_strategy,
     replay,
 )
-from .stimulate import BusTarget, OntoBusResult, parse_map, play_onto_bus, trace_interfaces
+from .stimulate import BusTarget, parse_map, play_onto_bus, trace_interfaces
 
 #: Exit code of ``replay`` when the ECU's frames differ from the recording beyond the tolerance
 #: (1 stays ``error: ...``, 2 is argparse's usage error).
@@ -56,7 +56,6 @@ __all__ = [
     "CycleTracker",
     "EcuFrame",
     "FrameStream",
-    "OntoBusResult",
     "RecordedTorque",
     "ReplayOutput",
     "ReplayResult",

@@ -357,3 +357,22 @@ def _tolerance_json(tol: Tolerance, codec: Codec) -> dict[str, Any]:
         if _discrete(codec.spec(n), s) and s not in tol.per_signal
     )
     return {"default": tol.default, "per_signal": tol.per_signal, "discrete_signals_exact": exact}
+
+
+@dataclass
+class ReplayResult:
+    """What a replay found, in process or onto a bus; ``report`` is what report.json holds."""
+
+    report: dict[str, Any]
+
+    @property
+    def verdict(self) -> str:
+        return str(self.report["comparison"]["verdict"])
+
+    @property
+    def exit_code(self) -> int:
+        return EXIT_CODES[self.verdict]
+
+    @property
+    def diverged(self) -> bool:
+        return self.verdict == DIFFERENT

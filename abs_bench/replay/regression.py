@@ -36,8 +36,7 @@ from ..errors import FrameDecodeError
 from ..protocol import strategy_of
 from ..trace import TraceReader
 from .compare import (
-    DIFFERENT,
-    EXIT_CODES,
+    ReplayResult,
     RowSink,
     StreamingCompare,
     Tolerance,
@@ -102,25 +101,6 @@ def detect_strategy(path: Path, codec: Codec, limit: int = 20_000) -> str | None
                 continue
             return strategy_of(idx)
     return None
-
-
-@dataclass
-class ReplayResult:
-    """What a regression replay found; ``report`` is what report.json holds."""
-
-    report: dict[str, Any]
-
-    @property
-    def verdict(self) -> str:
-        return str(self.report["comparison"]["verdict"])
-
-    @property
-    def exit_code(self) -> int:
-        return EXIT_CODES[self.verdict]
-
-    @property
-    def diverged(self) -> bool:
-        return self.verdict == DIFFERENT
 
 
 #: How far back a followed command is looked up (cycles): older than this, it is the last one

@@ -21,7 +21,7 @@ from .. import dbc
 from ..codec import Codec
 from ..errors import BusError, ConfigError, FrameDecodeError
 from ..trace import TraceReader, TraceRecorder
-from .compare import EXIT_CODES, RowSink, StreamingCompare, Tolerance
+from .compare import ReplayResult, RowSink, StreamingCompare, Tolerance
 from .keying import COMPARED, CycleTracker, FrameStream, Position, positions, sides
 
 if TYPE_CHECKING:
@@ -215,21 +215,6 @@ def _send_all(p: _Plan, sink: _AnswerSink, skip_s: float, linger_s: float) -> La
     return errors
 
 
-@dataclass
-class OntoBusResult:
-    """What a replay onto a bus found; ``report`` is what report.json holds."""
-
-    report: dict[str, Any]
-
-    @property
-    def verdict(self) -> str:
-        return str(self.report["comparison"]["verdict"])
-
-    @property
-    def exit_code(self) -> int:
-        return EXIT_CODES[self.verdict]
-
-
 def play_onto_bus(
     trace: Path,
     targets: dict[str | None, BusTarget],
@@ -240,7 +225,7 @@ def play_onto_bus(
     tolerance: Tolerance | None = None,
     codec: Codec | None = None,
     rows: RowSink | None = None,
-) -> OntoBusResult:
+) -> ReplayResult:
     """Send the trace's plant-side frames with their recorded timing and record the answers.
 
     ``targets`` maps a trace interface name to a bus, or ``None`` to the one bus that takes
@@ -279,7 +264,7 @@ def play_onto_bus(
         sink.stream,
         None if answered else "no ECU answered with ABS_BrakeCmd or ABS_EcuEstimate",
     )
-    return OntoBusResult(report)
+    return ReplayResult(report)
 
 
 def _report(
