@@ -16,7 +16,7 @@ cantools bit for bit (Hypothesis), and every input the fast path does not model 
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Literal, NamedTuple, cast
 
 import can
@@ -252,7 +252,9 @@ class MessageSpec:
     """What the bench needs to know about one DBC message, resolved once at start-up.
 
     ``layout`` is set for the messages the fast path packs (see the module docstring);
-    ``crc_function`` is the table CRC, or cantools' for the reference codec.
+    ``crc_function`` is the table CRC, or cantools' for the reference codec. ``name``,
+    ``frame_id``, ``dlc`` and ``is_extended_id`` are copied from ``msg`` here: they are read for
+    every frame, and cantools' properties cost a Python call each.
     """
 
     msg: Message
@@ -262,18 +264,19 @@ class MessageSpec:
     cycle_s: float
     layout: FastLayout | None = None
     crc_function: CrcFunction = profile2_crc
+    name: str = field(init=False)
+    frame_id: int = field(init=False)
+    dlc: int = field(init=False)
+    is_extended_id: bool = field(init=False)
 
-    @property
-    def name(self) -> str:
-        return str(self.msg.name)
-
-    @property
-    def frame_id(self) -> int:
-        return int(self.msg.frame_id)
-
-    @property
-    def dlc(self) -> int:
-        return int(self.msg.length)
+    def __post_init__(self) -> None:
+        for attr, value in (
+            ("name", str(self.msg.name)),
+            ("frame_id", int(self.msg.frame_id)),
+            ("dlc", int(self.msg.length)),
+            ("is_extended_id", bool(self.msg.is_extended_frame)),
+        ):
+            object.__setattr__(self, attr, value)
 
     def crc_of(self, data: bytes | bytearray) -> int:
         """Profile 2 CRC8 of a payload, data ID chosen by its alive counter."""
@@ -317,9 +320,11 @@ def _spec(msg: Message, loop_s: float, fast: bool) -> MessageSpec:
     return MessageSpec(msg, counter, crc, base, cycle_s, layout, crc_function)
 
 
-@dataclass(frozen=True)
-class Decoded:
-    """A frame decoded against the DBC. ``crc_ok`` is None for unprotected messages."""
+class Decoded(NamedTuple):
+    """A frame decoded against the DBC. ``crc_ok`` is None for unprotected messages.
+
+    A NamedTuple: one is built for every received frame, where a frozen dataclass costs 3x.
+    """
 
     spec: MessageSpec
     signals: dict[str, Any]

@@ -30,14 +30,17 @@ def make_core(strategy: str, codec: Codec) -> EcuCore:
     return EcuCore(strategy, quantisation_var=quantisation_var(codec), torque_lsb=lsb)
 
 
-@dataclass
+@dataclass(slots=True)
 class PendingCycle:
-    """One plant cycle's frames as they come in (same alive counter), until it runs."""
+    """One plant cycle's frames as they come in (same alive counter), until it runs.
+
+    ``received`` has one bit per message the session consumes (its ``_Input.bit``).
+    """
 
     counter: int
     step: int
     t_first: float
-    received: set[str] = field(default_factory=set)
+    received: int = 0
     values: dict[str, float] = field(default_factory=dict)
 
 
@@ -51,9 +54,11 @@ _VALUES: dict[str, tuple[tuple[str, str], ...]] = {
 
 def take_values(p: PendingCycle, name: str, s: dict[str, Any]) -> None:
     """Store a usable frame's values in its cycle, unless one is not finite."""
-    got = {key: float(s[sig]) for key, sig in _VALUES.get(name, ())}
-    if all(math.isfinite(x) for x in got.values()):  # a DBC integer always is
-        p.values.update(got)
+    got = [(key, float(s[sig])) for key, sig in _VALUES.get(name, ())]
+    for _, x in got:
+        if not math.isfinite(x):  # a DBC integer always is
+            return
+    p.values.update(got)
 
 
 def encode_outputs(

@@ -19,14 +19,13 @@ run silent for ``STALE_RUN_S`` may be abandoned for a new one.
 from __future__ import annotations
 
 import logging
-import math
 import time
-from typing import Any
+from typing import Any, NamedTuple
 
 import can
 
 from abs_bench import dbc
-from abs_bench.codec import Codec, Decoded
+from abs_bench.codec import Codec, Decoded, MessageSpec
 from abs_bench.errors import (
     AbsBenchError,
     BusError,
@@ -44,7 +43,12 @@ from abs_bench.protocol import (
     Periods,
     counter_step,
 )
-from abs_bench.supervision import DEFAULT_TIMEOUT_FACTOR, E2EState, Supervisor
+from abs_bench.supervision import (
+    DEFAULT_TIMEOUT_FACTOR,
+    E2EState,
+    MessageSupervisor,
+    Supervisor,
+)
 from abs_bench.timing import LatencyStats
 
 from .core import CycleInput, CycleOutput
@@ -71,6 +75,19 @@ RX_KINDS = (
     "before_first_counter",
     "supervised",
 )
+# Enum members read once: ``EcuStatusState.IDLE`` is a Python-level lookup, run per frame here.
+_IDLE, _RUNNING = EcuStatusState.IDLE, EcuStatusState.RUNNING
+_DRIVER_BRAKE = BrakeStatus.DRIVER_BRAKE
+_VALID = E2EState.VALID
+
+
+class _Input(NamedTuple):
+    """A message the cycle consumes, resolved once: read for every frame of it."""
+
+    name: str
+    spec: MessageSpec
+    bit: int  # its bit in ``PendingCycle.received``
+    sup: MessageSupervisor
 
 
 class EcuSession:
@@ -97,8 +114,13 @@ class EcuSession:
             (dbc.PLANT_TRUTH,) if strategy == "oracle" else ()
         )
         self.sup = Supervisor(codec, self.needed, timeout_factor)
+        self._sups = tuple(self.sup[n] for n in self.needed)
+        self._inputs = {
+            s.spec.frame_id: _Input(s.name, s.spec, 1 << i, s) for i, s in enumerate(self._sups)
+        }
+        self._all_received = (1 << len(self.needed)) - 1  # PendingCycle.received when complete
         self.omega_rolling = rolling_omega(self.core.op)
-        self.state = EcuStatusState.IDLE
+        self.state = _IDLE
         self.run_id: int | None = None
         self.lockstep = True
         self.runs_done = 0
@@ -215,7 +237,8 @@ class EcuSession:
         return []
 
     def _sane_now(self, now: float) -> float:
-        if isinstance(now, int | float) and math.isfinite(now) and abs(now) < MAX_TIME_S:
+        # the chained comparison also rejects NaN and inf (and ints too large for a float)
+        if isinstance(now, (int, float)) and -MAX_TIME_S < now < MAX_TIME_S:
             self.now = float(now)
         else:
             self.times_replaced += 1
@@ -226,24 +249,21 @@ class EcuSession:
         ts = frame.timestamp
         if not ts:
             return now
-        if isinstance(ts, int | float) and abs(ts - now) <= MAX_STAMP_SKEW_S:
+        if isinstance(ts, (int, float)) and abs(ts - now) <= MAX_STAMP_SKEW_S:
             return float(ts)  # NaN fails the comparison, inf is too far
         self.stamps_replaced += 1
         return now
 
     def _on_frame(self, frame: can.Message, now: float) -> list[can.Message]:
-        d, name = self._decode(frame)
+        inp = self._inputs.get(frame.arbitration_id)
+        if inp is None:
+            return self._other_frame(frame, now)
+        try:
+            d: Decoded | None = self.codec.decode_payload(inp.spec, frame.data, frame.timestamp)
+        except FrameDecodeError:
+            d = None
         rx = self.rx
-        if name == dbc.BENCH_CTRL:
-            if d is None:
-                rx["undecodable_bench_ctrl"] += 1
-                return []
-            rx["bench_ctrl"] += 1
-            return self._bench_ctrl(d.signals, now)
-        if name not in self.needed:
-            rx["unknown_id" if name is None else "not_consumed"] += 1
-            return []
-        if self.state == EcuStatusState.IDLE:
+        if self.state == _IDLE:
             rx["no_run"] += 1
             return []
         self.t_seen = now
@@ -256,19 +276,32 @@ class EcuSession:
             rx["before_first_counter"] += 1  # a corrupted frame before any cycle: no clock yet
             return out
         rx["supervised"] += 1
-        verdict = self.sup.on_frame(frame, self.clock.at(self.step, ts), d)
-        self.state = EcuStatusState.RUNNING
+        verdict = inp.sup.on_frame(frame, self.clock.at(self.step, ts), d)
+        self.state = _RUNNING
         if not known or counter is None:
             return out
         p = self.pending
         if p is None:
             self.pending = p = PendingCycle(counter, self.step, ts)
-        p.received.add(name)
-        if verdict is not None and verdict.usable and d is not None:
-            take_values(p, name, d.signals)
-        if p.received.issuperset(self.needed):
+        p.received |= inp.bit
+        if verdict.usable and d is not None:
+            take_values(p, inp.name, d.signals)
+        if p.received == self._all_received:
             out += self._flush(ts)
         return out
+
+    def _other_frame(self, frame: can.Message, now: float) -> list[can.Message]:
+        """A frame of no message the cycle consumes: ``ABS_BenchCtrl``, or only counted."""
+        d, name = self._decode(frame)
+        rx = self.rx
+        if name == dbc.BENCH_CTRL:
+            if d is None:
+                rx["undecodable_bench_ctrl"] += 1
+                return []
+            rx["bench_ctrl"] += 1
+            return self._bench_ctrl(d.signals, now)
+        rx["unknown_id" if name is None else "not_consumed"] += 1
+        return []
 
     def _decode(self, frame: can.Message) -> tuple[Decoded | None, str | None]:
         """The decoded frame (None if it does not decode) and its message name (None: unknown)."""
@@ -308,7 +341,7 @@ class EcuSession:
         """
         now = self._sane_now(now)
         p = self.pending
-        if self.state != EcuStatusState.RUNNING or p is None or self.lockstep:
+        if self.state != _RUNNING or p is None or self.lockstep:
             return []
         if now - p.t_first > 0.8 * self.dt:
             try:
@@ -399,11 +432,12 @@ class EcuSession:
     def _cycle(self, p: PendingCycle, ts: float) -> list[can.Message]:
         t_start = time.perf_counter()
         core = self.core
-        t = self.clock.at(self.step, ts) if not self.lockstep else p.step * self.dt
+        t = p.step * self.dt if self.lockstep else self.clock.at(self.step, ts)
         self.t_last = t
         blocked = self._coast_gap(p.step)
-        self.sup.poll(t)
-        sups = [self.sup[n] for n in self.needed]
+        sups = self._sups
+        for s in sups:
+            s.poll(t)
         v = p.values
         have_y = "omega" in v and "a" in v
         if "true_v_x" in v:
@@ -414,12 +448,12 @@ class EcuSession:
         self.failsafe.update(
             t,
             timed_out=[s.name for s in sups if s.timed_out],
-            invalid=[s for s in sups if s.state is not E2EState.VALID],
+            invalid=[s for s in sups if s.state is not _VALID],
             blocked=blocked,
         )
         out = self._decide(t, v, have_y, blocked)
         self.cycles += 1
-        self.coasted += int(out.coasting)
+        self.coasted += out.coasting
         frames = self._encode(p, out)
         self.compute.add(time.perf_counter() - t_start)
         return frames
@@ -449,7 +483,7 @@ class EcuSession:
         self, t: float, v: dict[str, float], have_y: bool, blocked: Blocked | None
     ) -> CycleOutput:
         """The core's output, or the driver pass-through when it is blocked or fails."""
-        allow_abs = self.mode == BrakeStatus.DRIVER_BRAKE
+        allow_abs = self.failsafe.mode == _DRIVER_BRAKE
         out: CycleOutput | None = None
         if blocked is None:
             inp = CycleInput(
@@ -468,7 +502,8 @@ class EcuSession:
 
     def _encode(self, p: PendingCycle, out: CycleOutput) -> list[can.Message]:
         """This cycle's frames, with the fail-safe status; advances the alive counters."""
-        status = out.status if self.mode == BrakeStatus.DRIVER_BRAKE else self.mode
+        mode = self.failsafe.mode
+        status = out.status if mode == _DRIVER_BRAKE else mode
         est_c = None
         if p.step % self.periods.estimate_every == 0:
             est_c = self.est_counter
