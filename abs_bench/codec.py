@@ -119,6 +119,24 @@ class _Field(NamedTuple):
     span: int  # 1 << length, subtracted from a negative two's-complement raw value
 
 
+def _range_checked(f: _Field) -> bool:
+    """Whether a clipped value of ``f`` can still give a raw value outside its bit field.
+
+    Not for a linear or identity conversion whose DBC ``[min, max]`` maps inside the raw range:
+    ``round((v - offset) / scale)`` is monotone in ``v``, so the clipped value's raw value lies
+    between those of ``min`` and ``max``. cantools' own conversions (``_METHOD``) are checked.
+    """
+    if f.kind == _METHOD:
+        return True
+    ends = []
+    for v in (f.minimum, f.maximum):
+        try:
+            ends.append(round(v) if f.kind == _IDENTITY else round((v - f.offset) / f.scale))
+        except (ValueError, OverflowError, ZeroDivisionError):
+            return True
+    return not all(isinstance(r, int) and f.raw_min <= r <= f.raw_max for r in ends)
+
+
 @dataclass(frozen=True, slots=True)
 class FastLayout:
     """Hand-written packing of one message, laid out once from its cantools ``Message``.
@@ -132,6 +150,23 @@ class FastLayout:
     byteorder: Literal["little", "big"]  # for int.from_bytes / int.to_bytes
     length: int
     fields: tuple[_Field, ...]
+    # per field, what encode / decode read, in the order they read it (positional unpacking of
+    # a short plain tuple is several times cheaper than NamedTuple attribute reads)
+    _encode_steps: tuple[tuple[Any, ...], ...] = field(init=False, repr=False)
+    _decode_steps: tuple[tuple[Any, ...], ...] = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        enc = tuple(
+            (f.name, f.minimum, f.maximum, f.kind, f.scale, f.offset, f.to_raw)
+            + (_range_checked(f), f.raw_min, f.raw_max, f.shift, f.mask)
+            for f in self.fields
+        )
+        dec = tuple(
+            (f.name, f.kind == _IDENTITY, f.scale, f.offset, f.shift, f.mask, f.sign_bit, f.span)
+            for f in self.fields
+        )
+        object.__setattr__(self, "_encode_steps", enc)
+        object.__setattr__(self, "_decode_steps", dec)
 
     @staticmethod
     def of(msg: Message) -> FastLayout | None:
@@ -193,7 +228,6 @@ class FastLayout:
         """
         word = 0
         try:
-            # positional unpacking: several times cheaper than NamedTuple attribute reads
             for (
                 name,
                 lo,
@@ -202,13 +236,12 @@ class FastLayout:
                 scale,
                 offset,
                 to_raw,
+                checked,
                 rmin,
                 rmax,
                 shift,
                 mask,
-                _,
-                _,
-            ) in self.fields:
+            ) in self._encode_steps:
                 v = values[name]
                 if not isinstance(v, (int, float)):
                     return None
@@ -224,9 +257,9 @@ class FastLayout:
                     raw = round(v)
                 else:
                     raw = to_raw(v)
-                if not isinstance(raw, int) or raw < rmin or raw > rmax:
+                if checked and (not isinstance(raw, int) or raw < rmin or raw > rmax):
                     return None
-                word |= (raw & mask) << shift
+                word |= (raw & mask) << shift  # a raw that is no int raises TypeError here
         except (KeyError, ValueError, OverflowError, TypeError, ZeroDivisionError):
             return None  # missing signal, NaN, ...: cantools raises the error the caller sees
         return bytearray(word.to_bytes(self.length, self.byteorder))
@@ -235,11 +268,11 @@ class FastLayout:
         """Physical values of a payload of exactly ``length`` bytes, as cantools decodes them."""
         word = int.from_bytes(data, self.byteorder)
         out: dict[str, Any] = {}
-        for name, _, _, kind, scale, offset, _, _, _, shift, mask, sign_bit, span in self.fields:
+        for name, identity, scale, offset, shift, mask, sign_bit, span in self._decode_steps:
             raw = (word >> shift) & mask
             if raw & sign_bit:
                 raw -= span
-            out[name] = raw if kind == _IDENTITY else raw * scale + offset
+            out[name] = raw if identity else raw * scale + offset
         return out
 
 

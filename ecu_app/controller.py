@@ -103,6 +103,16 @@ class SlipController:
 
     def __init__(self, cp: ControllerParams, ap: ActuatorParams, vp: VehicleParams) -> None:
         self.cp, self.ap, self.vp = cp, ap, vp
+        dt = cp.dt_s
+        # per-cycle constants, read once (products as ``step`` wrote them: same floats)
+        self._dt = dt
+        self._dec = ap.dM_dec_Nmps * dt  # the rate window's step down and up
+        self._inc = ap.dM_inc_Nmps * dt
+        self._m_max = ap.M_b_max_Nm
+        self._r = vp.r_m
+        self._kp, self._ki = cp.Kp_Nms_per_rad, cp.Ki_Nm_per_rad
+        self._slope = self._kp + self._ki * dt  # dM/de < 0
+        self._v_handback = cp.handback_speed_mps
         self.reset()
 
     def reset(self) -> None:
@@ -110,12 +120,6 @@ class SlipController:
         self.finished = False
         self.integral = 0.0
         self.torque = 0.0
-
-    def _window(self) -> tuple[float, float]:
-        dt = self.cp.dt_s
-        lo = max(0.0, self.torque - self.ap.dM_dec_Nmps * dt)
-        hi = min(self.ap.M_b_max_Nm, self.torque + self.ap.dM_inc_Nmps * dt)
-        return lo, hi
 
     def step(
         self,
@@ -130,27 +134,28 @@ class SlipController:
         ``allow_abs=False`` (data invalid or timed out, or the `locked` strategy) leaves ABS
         control and passes the driver's demand through, rate-limited like the actuator.
         """
-        cp, dt = self.cp, self.cp.dt_s
+        dt, v_handback = self._dt, self._v_handback
         lam = slip(omega, v_x_hat, self.vp)
-        omega_d = v_x_hat * (1.0 - lambda_d) / self.vp.r_m
-        if self.active and (v_x_hat < cp.handback_speed_mps or not allow_abs):
+        omega_d = v_x_hat * (1.0 - lambda_d) / self._r
+        if self.active and (v_x_hat < v_handback or not allow_abs):
             self.active = False
-            self.finished = v_x_hat < cp.handback_speed_mps
+            self.finished = v_x_hat < v_handback
         if (
             not self.active
             and allow_abs
             and not self.finished
-            and lam > cp.activation_slip
-            and v_x_hat >= cp.handback_speed_mps
+            and lam > self.cp.activation_slip
+            and v_x_hat >= v_handback
         ):
             self.active = True
             # bumpless start: choose I so that the PI output equals the torque applied now
             e0 = omega_d - omega
-            self.integral = (self.torque - cp.Kp_Nms_per_rad * e0) / cp.Ki_Nm_per_rad - e0 * dt
-        lo, hi = self._window()
+            self.integral = (self.torque - self._kp * e0) / self._ki - e0 * dt
+        # the actuator's window: [M_prev - dM_dec*dt, M_prev + dM_inc*dt] within [0, M_max]
+        lo = max(0.0, self.torque - self._dec)
+        hi = min(self._m_max, self.torque + self._inc)
         if self.active:
-            kp, ki = cp.Kp_Nms_per_rad, cp.Ki_Nm_per_rad
-            slope = kp + ki * dt  # dM/de < 0
+            kp, ki, slope = self._kp, self._ki, self._slope
             base = ki * self.integral
             e = omega_d - omega
             e_lo = (hi - base) / slope  # e giving the highest allowed torque

@@ -21,6 +21,10 @@ from . import ukf as ukf_mod
 from .controller import SlipController, reference_slip, slip_map
 from .ukf import ConstrainedUKF
 
+# Enum members read once: a lookup on the Enum class is Python-level code, run every cycle here.
+_ABS_CONTROL, _FINISHED = BrakeStatus.ABS_CONTROL, BrakeStatus.FINISHED
+_DRIVER_BRAKE = BrakeStatus.DRIVER_BRAKE
+
 
 class CycleInput(NamedTuple):
     """What one ECU cycle gets from the bus; None where a value is missing or invalid.
@@ -80,6 +84,7 @@ class EcuCore:
             self.op.vehicle, self.cp.slip_map_speed_mps, self.cp.slip_map_sigma0_per_m
         )
         self.torque_source: TorqueSource | None = None
+        self._abs_strategy = strategy != "locked"  # the locked strategy never allows ABS
         self.start()
 
     def follow_torque(self, source: TorqueSource | None) -> None:
@@ -138,16 +143,16 @@ class EcuCore:
             self.omega_ctrl,
             self.v_ctrl,
             lambda_d,
-            allow_abs=allow_abs and self.strategy != "locked",
+            allow_abs and self._abs_strategy,
         )
         # the command goes on the bus quantised; the observer must use what the plant gets
         self.last_torque = round(out.torque_Nm / self.torque_lsb) * self.torque_lsb
         if out.abs_active:
-            status = BrakeStatus.ABS_CONTROL
+            status = _ABS_CONTROL
         elif self.ctrl.finished:
-            status = BrakeStatus.FINISHED
+            status = _FINISHED
         else:
-            status = BrakeStatus.DRIVER_BRAKE
+            status = _DRIVER_BRAKE
         self.k += 1
         if not (
             math.isfinite(v_hat) and math.isfinite(theta_hat) and math.isfinite(self.last_torque)
