@@ -264,7 +264,7 @@ class FastLayout:
             return None  # missing signal, NaN, ...: cantools raises the error the caller sees
         return bytearray(word.to_bytes(self.length, self.byteorder))
 
-    def decode(self, data: bytes) -> dict[str, Any]:
+    def decode(self, data: bytes | bytearray) -> dict[str, Any]:
         """Physical values of a payload of exactly ``length`` bytes, as cantools decodes them."""
         word = int.from_bytes(data, self.byteorder)
         out: dict[str, Any] = {}
@@ -301,6 +301,7 @@ class MessageSpec:
     frame_id: int = field(init=False)
     dlc: int = field(init=False)
     is_extended_id: bool = field(init=False)
+    e2e_zero: dict[str, int] = field(init=False)  # the E2E signals, 0 until encode sets them
 
     def __post_init__(self) -> None:
         for attr, value in (
@@ -308,6 +309,7 @@ class MessageSpec:
             ("frame_id", int(self.msg.frame_id)),
             ("dlc", int(self.msg.length)),
             ("is_extended_id", bool(self.msg.is_extended_frame)),
+            ("e2e_zero", {n: 0 for n in (self.counter_signal, self.crc_signal) if n is not None}),
         ):
             object.__setattr__(self, attr, value)
 
@@ -400,11 +402,9 @@ class Codec:
         sensor model, saturation at the signal's range is what a real sender does.
         """
         spec = self.specs[name]
-        values = dict(signals)
+        values = {**signals, **spec.e2e_zero}
         if spec.counter_signal is not None:
             values[spec.counter_signal] = (counter or 0) % 16
-        if spec.crc_signal is not None:
-            values[spec.crc_signal] = 0
         layout = spec.layout
         data = None if layout is None else layout.encode(values)
         if data is None:
@@ -413,7 +413,7 @@ class Codec:
             data[0] = spec.crc_of(data)
         return can.Message(
             arbitration_id=spec.frame_id,
-            is_extended_id=bool(spec.msg.is_extended_frame),
+            is_extended_id=spec.is_extended_id,
             data=data,
             timestamp=timestamp,
         )
@@ -435,10 +435,10 @@ class Codec:
 
         Raises FrameDecodeError for a wrong length or a payload cantools cannot unpack.
         """
-        data = bytes(payload)
-        if len(data) != spec.dlc:
-            raise FrameDecodeError(f"{spec.name}: DLC {len(data)} where the DBC says {spec.dlc}")
+        if len(payload) != spec.dlc:
+            raise FrameDecodeError(f"{spec.name}: DLC {len(payload)} where the DBC says {spec.dlc}")
         layout = spec.layout
+        data = payload if layout is not None else bytes(payload)  # cantools wants bytes
         if layout is not None:
             signals = layout.decode(data)
         else:

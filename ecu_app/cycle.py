@@ -54,8 +54,9 @@ _VALUES: dict[str, tuple[tuple[str, str], ...]] = {
 
 def take_values(p: PendingCycle, name: str, s: dict[str, Any]) -> None:
     """Store a usable frame's values in its cycle, unless one is not finite."""
-    got = [(key, float(s[sig])) for key, sig in _VALUES.get(name, ())]
-    for _, x in got:
+    got = {}
+    for key, sig in _VALUES.get(name, ()):
+        x = got[key] = float(s[sig])
         if not math.isfinite(x):  # a DBC integer always is
             return
     p.values.update(got)
