@@ -438,10 +438,10 @@ class Codec:
         if len(payload) != spec.dlc:
             raise FrameDecodeError(f"{spec.name}: DLC {len(payload)} where the DBC says {spec.dlc}")
         layout = spec.layout
-        data = payload if layout is not None else bytes(payload)  # cantools wants bytes
         if layout is not None:
-            signals = layout.decode(data)
+            signals = layout.decode(payload)  # reads the payload as it is: no copy
         else:
+            data = bytes(payload)  # cantools wants bytes
             try:
                 # one plain message decodes to a flat signal dict (cantools' type is wider)
                 signals = cast(
@@ -451,7 +451,7 @@ class Codec:
                 raise FrameDecodeError(f"{spec.name}: cannot decode {data.hex()}: {e}") from e
         crc_ok = None
         if spec.data_id_base is not None:
-            crc_ok = data[0] == spec.crc_of(data)
+            crc_ok = payload[0] == spec.crc_of(payload)
         counter = None if spec.counter_signal is None else int(signals[spec.counter_signal])
         return Decoded(spec, signals, counter, crc_ok, float(timestamp))
 
