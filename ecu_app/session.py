@@ -447,9 +447,9 @@ class EcuSession:
         blocked = blocked or observer_blocked(core, self.truth, v, have_y, self.omega_rolling)
         self.failsafe.update(
             t,
-            timed_out=[s.name for s in sups if s.timed_out],
-            invalid=[s for s in sups if s.state is not _VALID],
-            blocked=blocked,
+            [s.name for s in sups if s.timed_out],  # timed out
+            [s for s in sups if s.state is not _VALID],  # invalid
+            blocked,
         )
         out = self._decide(t, v, have_y, blocked)
         self.cycles += 1
