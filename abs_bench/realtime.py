@@ -11,7 +11,8 @@ force so that the run summary states it:
   interval, and asks for ``SCHED_FIFO`` and ``mlockall`` when a priority is given. What the
   OS refuses is collected into one line; the run goes on with what it got.
 - :func:`gc_quiet` freezes the set-up heap and keeps the collector out of the loop.
-- :func:`recv_timeout` sleeps in the kernel until shortly before a deadline, then polls.
+- :func:`recv_timeout` sleeps in the kernel until shortly before a deadline, then polls;
+  or the node spins (:data:`WAITS`), where a sleeping core wakes late (virtual machines).
 - :class:`WriterThread` takes file formatting off the loop (trace and ``truth.csv``): onto a
   thread, or into the loop's wait slack.
 - :func:`verdict` says whether a finished run held real time.
@@ -48,6 +49,22 @@ long when the loop wants it back (CPython's default is 5 ms, five whole cycles).
 TIMER_SLACK_NS = 1
 """Timer slack of the loop thread: a ``select`` timeout ends when asked, not up to 50 us late."""
 
+WAITS = ("auto", "sleep", "spin")
+"""How a node waits for frames and deadlines (``--wait``).
+
+``sleep``: in the kernel until shortly before a deadline (:data:`SPIN_S`), then polling.
+``spin``: never asleep while a manoeuvre runs: a non-blocking poll, then ``sched_yield``, so the
+core never idles and a process woken on the same core (the ECU beside the plant) runs at once.
+It pays on a virtual machine, where a halted vCPU can take milliseconds to wake up
+(``docs/bench/bench.json``, ``platform``), and in lockstep, where every wake-up is on the
+critical path. ``auto``: spin in lockstep unless a real-time priority is asked, sleep in real
+time. A spinning ``SCHED_FIFO`` loop would be throttled by the kernel (``sched_rt_runtime_us``:
+50 ms of every second), so spinning never runs under ``SCHED_FIFO``.
+"""
+
+SPIN_IDLE_S = 0.02
+"""A spinning node blocks again after this long without a frame: a silent peer costs no core."""
+
 LATE_MISSING_LIMIT = 0.001
 """A run held real time when at most this share of its cycles had a late or missing command."""
 
@@ -65,12 +82,21 @@ class RealtimePolicy:
     cpu: int | None = None
     rt_priority: int | None = None
     gc_freeze: bool = True
+    wait: str = "auto"
 
     def __post_init__(self) -> None:
         if self.cpu is not None and self.cpu < 0:
             raise ConfigError(f"--cpu must be a core number >= 0, not {self.cpu}")
         if self.rt_priority is not None and not 1 <= self.rt_priority <= 99:
             raise ConfigError(f"--rt-priority must be 1..99 (SCHED_FIFO), not {self.rt_priority}")
+        if self.wait not in WAITS:
+            raise ConfigError(f"--wait must be one of {', '.join(WAITS)}, not {self.wait!r}")
+
+    def spins(self, lockstep: bool) -> bool:
+        """Whether the node spins (see :data:`WAITS`) in this mode."""
+        if self.wait == "auto":
+            return lockstep and self.rt_priority is None
+        return self.wait == "spin"
 
 
 def allowed_cpus() -> list[int]:
@@ -148,6 +174,7 @@ class Applied:
     policy: RealtimePolicy
     refused: list[str] = field(default_factory=list)
     mlocked: bool = False
+    spinning: bool = False
     _affinity: set[int] | None = None
     _sched: tuple[int, int] | None = None
     _switch: float | None = None
@@ -170,7 +197,12 @@ class Applied:
             "gc": "frozen after set-up, disabled in the loop" if self.policy.gc_freeze else "on",
             "switch_interval_s": sys.getswitchinterval(),
             "timer_slack_ns": LIBC.timer_slack(),
-            "requested": {"cpu": self.policy.cpu, "rt_priority": self.policy.rt_priority},
+            "wait": "spin" if self.spinning else "sleep",
+            "requested": {
+                "cpu": self.policy.cpu,
+                "rt_priority": self.policy.rt_priority,
+                "wait": self.policy.wait,
+            },
             "refused": list(self.refused),
         }
 
@@ -200,8 +232,9 @@ def apply_policy(policy: RealtimePolicy, realtime: bool = True) -> Applied:
     """Ask the OS for ``policy`` for the calling thread's process; never raises on refusal.
 
     ``realtime`` False (lockstep) still pins, but leaves timer slack and the GIL alone.
+    A spinning node (``policy.spins``) takes no ``SCHED_FIFO``: the refusal says why.
     """
-    out = Applied(policy)
+    out = Applied(policy, spinning=policy.spins(lockstep=not realtime))
     if policy.cpu is not None:
         before = os.sched_getaffinity(0)
         try:
@@ -219,12 +252,18 @@ def apply_policy(policy: RealtimePolicy, realtime: bool = True) -> Applied:
             out._slack = None
             out.refused.append(f"timer slack ({e.strerror or e})")
     if policy.rt_priority is not None:
-        before_s = (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority)
-        try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(policy.rt_priority))
-            out._sched = before_s
-        except OSError as e:  # PermissionError for most users
-            out.refused.append(f"SCHED_FIFO {policy.rt_priority} ({e.strerror or e})")
+        if out.spinning:
+            out.refused.append(
+                f"SCHED_FIFO {policy.rt_priority} (not with --wait spin: the kernel throttles "
+                "a spinning SCHED_FIFO loop for 50 ms of every second)"
+            )
+        else:
+            before_s = (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority)
+            try:
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(policy.rt_priority))
+                out._sched = before_s
+            except OSError as e:  # PermissionError for most users
+                out.refused.append(f"SCHED_FIFO {policy.rt_priority} ({e.strerror or e})")
         try:
             LIBC.mlockall()
             out.mlocked = True

@@ -71,6 +71,7 @@ class EcuNode:
         self._last_status = -1.0
         self._last_sensor_ts: float | None = None  # receive time of the newest sensor frame
         self._poll_ahead = False
+        self._last_rx = 0.0  # wall time of the newest frame: a spinning loop blocks when silent
         self._sensor_ids = frozenset(self.codec.spec(n).frame_id for n in self.session.needed)
         self.reports: list[dict[str, Any]] = []
 
@@ -98,7 +99,7 @@ class EcuNode:
             rep = {
                 **s.report(),
                 "faults": self.faults.summary() if self.faults else None,
-                "process": self.process,
+                "process": {**self.process, "wait": "spin" if self._spins() else "sleep"},
                 "own_echo": self.port.echo_report(s.cycles * s.dt or None),
             }
             self.port.reset_echo_stats()
@@ -154,6 +155,10 @@ class EcuNode:
         finally:
             applied.restore()
 
+    def _spins(self) -> bool:
+        """Spinning in this run (``--wait``; ``auto`` spins in lockstep only)."""
+        return self.policy.spins(self.session.lockstep)
+
     def _wait_s(self) -> float:
         """How long the next receive may sleep.
 
@@ -162,12 +167,18 @@ class EcuNode:
         (``realtime.recv_timeout``), so a frame is taken when it lands instead of after a
         wake-up; past the poll window it sleeps again. With a cycle half in, it polls for the
         rest during the window, then sleeps until shortly before that cycle is overdue.
-        Otherwise 50 ms, which only paces the status frame and the stop flag.
+        Spinning (``--wait spin``), running: 0, a poll, until the plant has been silent for
+        ``realtime.SPIN_IDLE_S``. Otherwise 50 ms, which only paces the status frame and the
+        stop flag.
         """
         s, p = self.session, self.session.pending
-        if s.lockstep or s.state != EcuStatusState.RUNNING:
+        if s.state != EcuStatusState.RUNNING:
             return 0.05
         now = self.wall()
+        if self._spins():
+            return 0.0 if now - self._last_rx < realtime.SPIN_IDLE_S else 0.05
+        if s.lockstep:
+            return 0.05
         if p is not None:  # the rest of the cycle is microseconds behind: poll for it
             if now - p.t_first < POLL_WINDOW_S:
                 return 0.0
@@ -180,10 +191,12 @@ class EcuNode:
     def _loop(self) -> int:
         s = self.session
         while not self._stop:
-            msg = self.port.recv(self._wait_s())
+            wait = self._wait_s()
+            msg = self.port.recv(wait)
             now = self.wall()
             before = (s.state, s.runs_done)
             if msg is not None:
+                self._last_rx = now
                 batch = [msg]
                 if not s.lockstep:  # take the whole backlog, so the newest cycle wins
                     batch += self.port.drain()
@@ -194,6 +207,8 @@ class EcuNode:
                 self._send(s.on_batch(batch, now))
             else:
                 self._send(s.on_idle(now))
+                if wait == 0.0 and self._spins():
+                    os.sched_yield()  # the plant may share this core
             self.port.release_held()
             self._after(*before)
             kill = self.faults.kill_at_s if self.faults else None

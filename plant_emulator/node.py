@@ -4,7 +4,8 @@ The bus and the clock are injected; the protocol is ``PlantSession`` and the phy
 ``PlantCore``. Lockstep advances to step k+1 only when the command answering step k has
 arrived (or a timeout passed), so a run is deterministic. Real time ticks on absolute 1 ms
 deadlines and uses the newest command, as a hardware rig would, counting the ticks whose answer
-was late or missing; it sleeps until shortly before each deadline and then polls.
+was late or missing; it sleeps until shortly before each deadline and then polls, or spins
+(``--wait``, ``abs_bench.realtime.WAITS``).
 
 Both modes write the trace and ``truth.csv`` in the loop's slack (real time: after the cycle's
 answer; lockstep: while the ECU computes it), never on a thread whose GIL the loop would wait
@@ -17,6 +18,7 @@ from __future__ import annotations
 import contextlib
 import gc
 import math
+import os
 import random
 import shutil
 import sys
@@ -115,12 +117,14 @@ class PlantNode:
         self.spin_s = 0.0 if self.lockstep else realtime.SPIN_S
         self._pumps: tuple[Callable[[float, Callable[[], float]], None], ...] = ()
         self.process: dict[str, Any] = {}
+        self.spinning = False  # --wait spin in force (set with the policy, at run)
 
     # ------------------------------------------------------------------ bus edge
     def _recv_until(self, deadline: float, stop: Callable[[], bool] | None = None) -> None:
         """Take frames until ``deadline``: asleep in the receive until ``spin_s`` before it,
         then polling, so the wake-up latency of a sleep does not land on the deadline."""
         spin, s = self.spin_s, self.session
+        spinning = self.spinning and s.running  # the handshake always sleeps
         while True:
             if stop is not None and stop():
                 return
@@ -130,11 +134,19 @@ class PlantNode:
                 for pump in self._pumps:  # the cycle's answer is in: write in the slack
                     pump(deadline - spin - PUMP_MARGIN_S, self.clock)
                 left = deadline - self.clock()
-            msg = self.port.recv(realtime.recv_timeout(left, spin) if spin else max(left, 0.0))
-            if msg is None:
-                if left <= 0.0 or not spin:
-                    return
-                continue
+            if spinning:
+                msg = self.port.recv(0.0)
+                if msg is None:
+                    if left <= 0.0:
+                        return
+                    os.sched_yield()  # a process woken on this core (the ECU) runs now
+                    continue
+            else:
+                msg = self.port.recv(realtime.recv_timeout(left, spin) if spin else max(left, 0.0))
+                if msg is None:
+                    if left <= 0.0 or not spin:
+                        return
+                    continue
             if not msg.is_error_frame:
                 self.session.on_frame(msg)
 
@@ -181,6 +193,7 @@ class PlantNode:
             if line:
                 self._say(line)
             self.process = applied.report()
+            self.spinning = applied.spinning
             self.wait_for_ecu()
             with realtime.gc_quiet(self.opt.policy.gc_freeze):
                 self.process["gc_enabled_in_loop"] = gc.isenabled()

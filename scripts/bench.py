@@ -10,6 +10,14 @@ real time vs lockstep stopping distance for the six scenarios (both modes over u
 which also gives lockstep as a multiple of real time), and the real-time soak: consecutive
 real-time stops from 50 m/s on ice (theta 4) until ``--realtime-s`` seconds have run.
 
+Real time runs under each of ``--schedules`` (the first one for the six-scenario comparison and
+the headline soak): ``one_core_spin``, plant and ECU on one core with the plant spinning
+(``--cpu C,C --wait spin``), and ``two_cores_sleep``, one core each, sleeping until shortly
+before each deadline under ``SCHED_FIFO`` (``--rt-priority``). Beside them, ``platform`` measures
+the machine with no bench code at all, cyclictest-style: how late a sleeping 1 ms loop wakes up
+and how long a spinning loop is stalled, on one core and on both at once; it says what any
+real-time loop can expect here.
+
 ``--realtime-s 0`` skips the soak; ``--scenarios`` limits the comparison. The JSON records the
 machine (CPU model, cores, kernel preemption model), the load average before the run and the
 software versions. Timings on a shared machine are noisy: every figure is a median or a
@@ -250,6 +258,104 @@ SIX = ("high_mu", "low_mu", "inclination", "sigma0_plus20", "mu_jump_down", "mu_
 VERSIONED = ("abs-bench", "python-can", "cantools", "numpy", "numba", "scipy", "filterpy")
 
 
+def schedules(rt_priority: int | None) -> dict[str, list[str]]:
+    """The real-time arrangements the bench compares, as ``abs-bench sil`` arguments."""
+    cores = sorted(os.sched_getaffinity(0))
+    prio = [] if rt_priority is None else ["--rt-priority", str(rt_priority)]
+    return {
+        "one_core_spin": ["--cpu", f"{cores[0]},{cores[0]}", "--wait", "spin"],
+        "two_cores_sleep": ["--wait", "sleep", *prio],
+    }
+
+
+PROBE = """
+import ctypes, ctypes.util, os, select, sys, time
+cpu, seconds, how, prio = int(sys.argv[1]), float(sys.argv[2]), sys.argv[3], int(sys.argv[4])
+os.sched_setaffinity(0, {cpu})
+ctypes.CDLL(ctypes.util.find_library("c")).prctl(29, 1, 0, 0, 0)  # timer slack 1 ns, as a node
+if prio:
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
+    except OSError:
+        prio = 0
+pc, late = time.perf_counter, []
+t0 = pc()
+n = int(seconds * 1000)
+if how == "sleep":  # absolute 1 ms deadlines, asleep in select until each
+    for k in range(1, n + 1):
+        left = t0 + k * 1e-3 - pc()
+        if left > 0:
+            select.select([], [], [], left)
+        late.append(pc() - (t0 + k * 1e-3))
+else:  # a busy loop: every gap between two clock reads longer than 50 us is a stall
+    last, end = t0, t0 + seconds
+    while last < end:
+        t = pc()
+        if t - last > 50e-6:
+            late.append(t - last)
+        last = t
+print(repr((prio, late)))
+"""
+
+
+def _probe(cpu: int, seconds: float, how: str, prio: int) -> subprocess.Popen[str]:
+    args = [sys.executable, "-c", PROBE, str(cpu), str(seconds), how, str(prio)]
+    return subprocess.Popen(args, stdout=subprocess.PIPE, text=True)
+
+
+def _probe_stats(how: str, seconds: float, out: str) -> dict[str, Any]:
+    import ast
+
+    prio, xs = ast.literal_eval(out.strip())
+    a = np.asarray(xs) * 1e6
+    n = int(seconds * 1000) if how == "sleep" else None
+    res: dict[str, Any] = {"sched_fifo_priority": prio or None}
+    if how == "sleep":
+        res |= {
+            "wakeups": n,
+            "p50_late_us": round(float(np.median(a)), 1),
+            "p99_late_us": round(float(np.percentile(a, 99)), 1),
+            "max_late_us": round(float(a.max()), 1),
+            "share_late_over_500us": float(np.mean(a > 500)),
+            "share_late_over_2ms": float(np.mean(a > 2000)),
+        }
+    else:
+        res |= {
+            "seconds": seconds,
+            "stalls_over_500us": int(np.sum(a > 500)),
+            "stalls_over_2ms": int(np.sum(a > 2000)),
+            "max_stall_us": round(float(a.max()), 1) if a.size else 0.0,
+            "stalled_share": round(float(a.sum() * 1e-6 / seconds), 5),
+        }
+    return res
+
+
+def platform_probe(seconds: float, rt_priority: int | None) -> dict[str, Any]:
+    """The machine alone, no bench code: what a 1 ms loop can expect here (cyclictest-like).
+
+    ``sleep``: absolute 1 ms deadlines, asleep in ``select`` until each (SCHED_FIFO when
+    ``rt_priority`` is granted), lateness of every wake-up. ``spin``: a busy loop, every stall
+    over 50 us; alone on one core, then on every core at once (as two spinning nodes would).
+    """
+    cores = sorted(os.sched_getaffinity(0))
+    prio = rt_priority or 0
+    out: dict[str, Any] = {"seconds_each": seconds}
+    p = _probe(cores[0], seconds, "sleep", prio)
+    out["sleep_1ms_one_core"] = _probe_stats("sleep", seconds, p.communicate()[0])
+    p = _probe(cores[0], seconds, "spin", 0)
+    out["spin_one_core"] = _probe_stats("spin", seconds, p.communicate()[0])
+    if len(cores) >= 2:
+        ps = [_probe(c, seconds, "spin", 0) for c in cores[:2]]
+        both = [_probe_stats("spin", seconds, q.communicate()[0]) for q in ps]
+        out["spin_two_cores_at_once"] = {
+            "stalls_over_500us": sum(b["stalls_over_500us"] for b in both),
+            "stalls_over_2ms": sum(b["stalls_over_2ms"] for b in both),
+            "max_stall_us": max(b["max_stall_us"] for b in both),
+            "per_core": both,
+        }
+    return out
+
+
 def _port() -> int:
     return random.randrange(50000, 60000)
 
@@ -362,11 +468,12 @@ def soak(realtime_s: float, sched: list[str]) -> dict[str, Any]:
 
 
 def modes(scenarios: list[str], sched: list[str]) -> dict[str, Any]:
-    """Each scenario in lockstep and in real time over udp_multicast: distances and speed."""
+    """Each scenario in lockstep (default scheduling) and in real time (``sched``) over
+    udp_multicast: distances and speed."""
     rows: list[dict[str, Any]] = []
     for name in scenarios:
         print(f"bench: {name} lockstep + real time ...", file=sys.stderr)
-        lock = sil("lockstep", name, sched)
+        lock = sil("lockstep", name, [])
         rt = sil("realtime", name, sched)
         dl, dr = lock.get("stopping_distance_m"), rt.get("stopping_distance_m")
         rows.append(
@@ -384,6 +491,7 @@ def modes(scenarios: list[str], sched: list[str]) -> dict[str, Any]:
     diffs = [abs(r["diff_pct"]) for r in rows if r["diff_pct"] is not None]
     factors = [r["lockstep_realtime_factor"] for r in rows if r["lockstep_realtime_factor"]]
     return {
+        "realtime_scheduling_args": sched,
         "scenarios": rows,
         "max_abs_diff_pct": max(diffs) if diffs else None,
         "lockstep_realtime_factor_min": min(factors) if factors else None,
@@ -523,10 +631,22 @@ def main() -> int:
         default=",".join(SIX),
         help="comma list for real time vs lockstep ('' skips; default the six)",
     )
-    ap.add_argument("--rt-priority", type=int, help="passed to every sil run (SCHED_FIFO)")
+    ap.add_argument(
+        "--rt-priority", type=int, help="SCHED_FIFO priority of the two_cores_sleep schedule"
+    )
+    ap.add_argument(
+        "--schedules",
+        default="one_core_spin,two_cores_sleep",
+        help="real-time arrangements to soak, the first one also for the six scenarios",
+    )
+    ap.add_argument("--platform-s", type=float, default=10.0, help="per platform probe")
     ap.add_argument("--out", type=Path)
     a = ap.parse_args()
-    sched = [] if a.rt_priority is None else ["--rt-priority", str(a.rt_priority)]
+    known = schedules(a.rt_priority)
+    picked = [x for x in a.schedules.split(",") if x]
+    if not picked or any(x not in known for x in picked):
+        ap.error(f"--schedules: a comma list of {', '.join(known)}")
+    prio = [] if a.rt_priority is None else ["--rt-priority", str(a.rt_priority)]
     res: dict[str, Any] = {
         "created_unix": round(time.time(), 1),
         "command": " ".join(["scripts/bench.py", *sys.argv[1:]]),
@@ -550,13 +670,21 @@ def main() -> int:
     res["ukf_step"] = ukf_vs_filterpy(min(a.cycles, 2000))
     print("bench: own echo cost, ECU ready after start ...", file=sys.stderr)
     res["own_echo"] = own_echo_cost()
-    res["ecu_start"] = ecu_ready_after_start(sched)
+    res["ecu_start"] = ecu_ready_after_start(prio)
+    if a.platform_s > 0:
+        print("bench: the platform alone (sleep and spin probes) ...", file=sys.stderr)
+        res["platform"] = platform_probe(a.platform_s, a.rt_priority)
     names = [x for x in a.scenarios.split(",") if x]
     if names:
-        res["modes"] = modes(names, sched)
+        res["modes"] = modes(names, known[picked[0]])
     if a.realtime_s > 0:
-        print(f"bench: real-time soak for {a.realtime_s} s ...", file=sys.stderr)
-        res["realtime"] = soak(a.realtime_s, sched)
+        for i, name in enumerate(picked):
+            print(f"bench: real-time soak for {a.realtime_s} s, {name} ...", file=sys.stderr)
+            r = {"schedule": name, **soak(a.realtime_s, known[name])}
+            if i == 0:
+                res["realtime"] = r
+            else:
+                res.setdefault("realtime_other_schedules", {})[name] = r
     res["load_average_after"] = list(os.getloadavg())
     text = json.dumps(res, indent=2)
     print(text)

@@ -36,6 +36,23 @@ def _all(*xs: Any) -> bool:
     return all(x is not None for x in xs)
 
 
+_SCHEDULE_LABEL = {
+    "one_core_spin": "plant and ECU on one core, the plant spinning (--cpu C,C --wait spin)",
+    "two_cores_sleep": "one core each, sleeping until each deadline (--wait sleep, SCHED_FIFO)",
+}
+
+
+def _soaks(b: dict[str, Any]) -> list[tuple[str, str]]:
+    """The soak entries of the JSON: the headline one first, then the other schedules."""
+    out = []
+    if "realtime" in b:
+        name = get(b, "realtime.schedule")
+        out.append(("realtime", _SCHEDULE_LABEL.get(name, name or "as given")))
+    for name in get(b, "realtime_other_schedules") or {}:
+        out.append((f"realtime_other_schedules.{name}", _SCHEDULE_LABEL.get(name, name)))
+    return out or [("realtime", "not run")]
+
+
 def rows(b: dict[str, Any]) -> list[Row]:
     """The figures of issue 10, in its order."""
     out: list[Row] = []
@@ -73,15 +90,32 @@ def rows(b: dict[str, Any]) -> list[Row]:
         lambda: f"{plant:.0f} µs",
         lambda: plant <= 40,
     )
-    share, fs = get(b, "realtime.late_missing_share"), get(b, "realtime.failsafe_events")
-    fb, rtt99 = get(b, "realtime.fallback_events"), get(b, "realtime.rtt_p99_us_worst")
-    row(
-        f"real time over udp_multicast, {_num(get(b, 'realtime.seconds'))} s of 50 m/s stops on "
-        "ice: late+missing, fail-safe, fallback, RTT p99 (worst run)",
-        "≤ 0.1 %, 0, 0, ≤ 400 µs",
-        [share, fs, fb, rtt99],
-        lambda: f"{100 * share:.3f} %, {fs}, {fb}, {rtt99:.0f} µs",
-        lambda: share <= 0.001 and fs == 0 and fb == 0 and rtt99 <= 400,
+    for key, label in _soaks(b):
+        share, fs = get(b, f"{key}.late_missing_share"), get(b, f"{key}.failsafe_events")
+        fb, rtt99 = get(b, f"{key}.fallback_events"), get(b, f"{key}.rtt_p99_us_worst")
+        secs = _num(get(b, f"{key}.seconds"))
+        row(
+            f"real time over udp_multicast, {secs} s of 50 m/s stops on ice, {label}: "
+            "late+missing, fail-safe, fallback, RTT p99 (worst run)",
+            "≤ 0.1 %, 0, 0, ≤ 400 µs",
+            [share, fs, fb, rtt99],
+            lambda s=share, f=fs, b_=fb, r=rtt99: f"{100 * s:.3f} %, {f}, {b_}, {r:.0f} µs",
+            lambda s=share, f=fs, b_=fb, r=rtt99: s <= 0.001 and f == 0 and b_ == 0 and r <= 400,
+        )
+    sl = get(b, "platform.sleep_1ms_one_core")
+    sp = get(b, "platform.spin_one_core")
+    sp2 = get(b, "platform.spin_two_cores_at_once")
+    out.append(
+        (
+            "the platform alone (no bench code): a sleeping 1 ms loop woken > 0.5 ms / > 2 ms "
+            "late; stalls > 2 ms of a spinning loop on one core / on two at once",
+            "—",
+            f"{100 * sl['share_late_over_500us']:.2f} % / {100 * sl['share_late_over_2ms']:.2f} %"
+            f"; {sp['stalls_over_2ms']} / {sp2['stalls_over_2ms']} in {sp['seconds']:.0f} s"
+            if _all(sl, sp, sp2)
+            else "not measured",
+            None,
+        )
     )
     c50 = get(b, "realtime.ecu_compute_p50_us_weighted")
     c99 = get(b, "realtime.ecu_compute_p99_us_worst")

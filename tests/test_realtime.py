@@ -148,17 +148,30 @@ def test_cores_are_chosen_apart(monkeypatch: pytest.MonkeyPatch) -> None:
 def test_sil_cpu_argument(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0, 1})
 
-    def ns(cpu: str | None, prio: int | None = None) -> argparse.Namespace:
-        return argparse.Namespace(cpu=cpu, rt_priority=prio)
+    def ns(cpu: str | None, prio: int | None = None, wait: str = "auto") -> argparse.Namespace:
+        return argparse.Namespace(cpu=cpu, rt_priority=prio, wait=wait)
 
-    assert realtime_pair(ns(None)) == (["--cpu", "0"], ["--cpu", "1"])
-    assert realtime_pair(ns("1")) == (["--cpu", "1"], ["--cpu", "0"])
-    assert realtime_pair(ns("none", 5)) == (["--rt-priority", "5"], ["--rt-priority", "5"])
-    for bad in ("0,0", "a", "0,1,0", "7"):
+    auto = ["--wait", "auto"]
+    assert realtime_pair(ns(None)) == (["--cpu", "0", *auto], ["--cpu", "1", *auto])
+    assert realtime_pair(ns("1")) == (["--cpu", "1", *auto], ["--cpu", "0", *auto])
+    prio = ["--rt-priority", "5"]
+    assert realtime_pair(ns("none", 5)) == ([*prio, *auto], [*prio, *auto])
+    # one core for both: only the plant may spin, the ECU sleeps beside it
+    assert realtime_pair(ns("0,0", wait="spin")) == (
+        ["--cpu", "0", "--wait", "spin"],
+        ["--cpu", "0", "--wait", "sleep"],
+    )
+    assert realtime_pair(ns("1,0", wait="sleep")) == (
+        ["--cpu", "1", "--wait", "sleep"],
+        ["--cpu", "0", "--wait", "sleep"],
+    )
+    for bad in ("a", "0,1,0", "7", "0,7"):
         with pytest.raises(ConfigError):
             realtime_pair(ns(bad))
     with pytest.raises(ConfigError):
         realtime_pair(ns(None, 0))
+    with pytest.raises(ConfigError, match="--wait"):
+        realtime_pair(ns(None, wait="busy"))
 
 
 def test_refused_policy_says_so_in_one_line_and_goes_on(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -180,7 +193,7 @@ def test_refused_policy_says_so_in_one_line_and_goes_on(monkeypatch: pytest.Monk
         assert "SCHED_FIFO 50" in line and "mlockall" in line and "core 0" in line
         assert rep["policy"] == "SCHED_OTHER" and rep["priority"] == 0
         assert rep["mlockall"] is False and rep["pinned"] is (before[1] == [0])
-        assert rep["requested"] == {"cpu": 0, "rt_priority": 50}
+        assert rep["requested"] == {"cpu": 0, "rt_priority": 50, "wait": "auto"}
         assert rep["refused"] == applied.refused
         assert rep["timer_slack_ns"] == realtime.TIMER_SLACK_NS  # needs no privilege
     finally:
@@ -206,6 +219,27 @@ def test_granted_policy_is_in_force_and_restored() -> None:
         applied.restore()
     assert os.sched_getscheduler(0) == os.SCHED_OTHER
     assert realtime.allowed_cpus() == cpus and sys.getswitchinterval() == switch
+
+
+def test_spinning_never_runs_under_sched_fifo() -> None:
+    """A spinning SCHED_FIFO loop is throttled by the kernel: the priority is refused, said so."""
+    pol = RealtimePolicy(rt_priority=5, wait="spin")
+    assert pol.spins(lockstep=False) and pol.spins(lockstep=True)
+    assert RealtimePolicy().spins(lockstep=True) and not RealtimePolicy().spins(lockstep=False)
+    assert not RealtimePolicy(rt_priority=5).spins(lockstep=True)  # auto with a priority
+    assert not RealtimePolicy(wait="sleep").spins(lockstep=True)
+    with pytest.raises(ConfigError, match="--wait"):
+        RealtimePolicy(wait="busy")
+    applied = realtime.apply_policy(pol)
+    try:
+        assert applied.spinning and os.sched_getscheduler(0) == os.SCHED_OTHER
+        assert any("not with --wait spin" in r for r in applied.refused)
+        line = applied.refused_line("plant")
+        assert line is not None and "SCHED_FIFO 5" in line and "running on" in line
+        rep = applied.report()
+        assert rep["wait"] == "spin" and rep["requested"]["wait"] == "spin"
+    finally:
+        applied.restore()
 
 
 def test_lockstep_policy_leaves_the_gil_and_timer_slack_alone() -> None:
@@ -458,6 +492,42 @@ def test_short_realtime_sil_has_verdict_and_scheduling_record(
         assert set(procs["plant"]["affinity"]).isdisjoint(procs["ecu"]["affinity"])
 
 
+def test_realtime_sil_on_one_core_with_the_plant_spinning(tmp_path: Path, udp_port: int) -> None:
+    """``--cpu C,C --wait spin``: both on core C, the plant spins, the ECU sleeps beside it."""
+    core = realtime.allowed_cpus()[0]
+    out = tmp_path / "spin"
+    proc = run_cli(
+        "sil",
+        "--mode",
+        "realtime",
+        "--scenario",
+        "high_mu",
+        "--duration",
+        "0.5",
+        "--no-plots",
+        "--quiet",
+        "--out",
+        str(out),
+        "--interface",
+        "udp_multicast",
+        "--ignore-can-config",
+        "--bus-option",
+        f"port={udp_port}",
+        "--cpu",
+        f"{core},{core}",
+        "--wait",
+        "spin",
+        timeout=120,
+    )
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    s = json.loads((out / "summary.json").read_text())
+    plant, ecu = s["timing"]["plant"]["process"], s["timing"]["ecu"]["process"]
+    assert plant["affinity"] == ecu["affinity"] == [core]
+    assert plant["wait"] == "spin" and plant["requested"]["wait"] == "spin"
+    assert ecu["wait"] == "sleep" and ecu["requested"]["wait"] == "sleep"
+    assert s["cycles"] > 400 and s["realtime"] in ("held", "DEGRADED")
+
+
 # ---------------------------------------------------------------------------- the README table
 def _bench_table() -> Any:
     import importlib.util
@@ -515,7 +585,15 @@ def test_ecu_sleeps_then_polls_around_the_frames_it_expects() -> None:
         s = node.session
         assert node._wait_s() == 0.05  # idle
         s.state, s.lockstep = EcuStatusState.RUNNING, True
-        assert node._wait_s() == 0.05  # lockstep: no timer at all
+        assert node._wait_s() == 0.05  # lockstep, the plant silent: no timer at all
+        node._last_rx = now - 0.001
+        assert node._wait_s() == 0.0  # lockstep, frames flowing: --wait auto spins
+        node._last_rx = now - 2 * realtime.SPIN_IDLE_S
+        assert node._wait_s() == 0.05  # silent for a while: blocks again
+        node.policy = RealtimePolicy(rt_priority=1)
+        node._last_rx = now - 0.001
+        assert node._wait_s() == 0.05  # a real-time priority: auto never spins
+        node.policy = RealtimePolicy()
         s.lockstep = False
         s.pending = PendingCycle(3, 3, now - 0.0001)
         assert node._wait_s() == 0.0  # the rest of the cycle is about to land: poll
@@ -564,7 +642,9 @@ def test_lockstep_run_says_the_verdict_does_not_apply_and_records_its_scheduling
         s["realtime"] == "not applicable (lockstep)" and s["realtime_verdict"]["applies"] is False
     )
     p = s["timing"]["plant"]["process"]
-    assert p["policy"] == "SCHED_OTHER" and p["requested"] == {"cpu": None, "rt_priority": None}
+    assert p["policy"] == "SCHED_OTHER"
+    assert p["requested"] == {"cpu": None, "rt_priority": None, "wait": "auto"}
+    assert p["wait"] == "spin"  # auto: lockstep spins
     assert p["gc_enabled_in_loop"] is False and gc.isenabled()
     assert s["timing"]["plant"]["own_echo"]["own_echoes"] == 0  # virtual: no loop-back
     lines = (tmp_path / "run" / TRUTH_CSV).read_text().splitlines()

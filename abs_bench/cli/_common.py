@@ -20,7 +20,7 @@ from ..codec import Codec
 from ..errors import ConfigError
 from ..faults import FaultInjector, FaultSpec
 from ..protocol import MODES
-from ..realtime import RealtimePolicy, check_cpu, pair_cpus
+from ..realtime import WAITS, RealtimePolicy, check_cpu, pair_cpus
 from ._guard import add_overwrite_arg, bitrate_arg, float_arg, int_arg, log_file_arg
 
 # TODO(lead): moves to abs_bench/protocol.py; the only definition until then
@@ -228,7 +228,8 @@ def add_realtime_args(p: argparse.ArgumentParser, pair: bool = False) -> None:
             "--cpu",
             metavar="PLANT[,ECU]",
             help="cores for the plant and the ECU process (default: the first two allowed "
-            "cores when there are two or more; 'none' leaves both unpinned)",
+            "cores when there are two or more; 'none' leaves both unpinned; one core for both, "
+            "e.g. 0,0, suits --wait spin on a virtual machine)",
         )
     else:
         g.add_argument("--cpu", type=int, metavar="N", help="pin this process to core N")
@@ -239,16 +240,27 @@ def add_realtime_args(p: argparse.ArgumentParser, pair: bool = False) -> None:
         help="SCHED_FIFO priority 1..99 and mlockall, where permitted (default: normal "
         "scheduling); when refused the run says so in one line and goes on",
     )
+    g.add_argument(
+        "--wait",
+        choices=WAITS,
+        default="auto",
+        help="sleep until shortly before each deadline, then poll; or spin (poll and yield, "
+        "the core never idles: for virtual machines, whose idle cores wake late); auto "
+        "(default) spins in lockstep, sleeps in real time"
+        + ("; when both processes share a core only the plant spins" if pair else ""),
+    )
 
 
 def realtime_policy(a: argparse.Namespace) -> RealtimePolicy:
     """The policy of a plant or ECU command line (or the one ``sil`` handed down)."""
     check_cpu(a.cpu)
-    return RealtimePolicy(cpu=a.cpu, rt_priority=a.rt_priority)
+    return RealtimePolicy(cpu=a.cpu, rt_priority=a.rt_priority, wait=a.wait)
 
 
 def realtime_pair(a: argparse.Namespace) -> tuple[list[str], list[str]]:
-    """sil's ``--cpu PLANT[,ECU]`` and ``--rt-priority`` as the plant's and the ECU's arguments."""
+    """sil's ``--cpu PLANT[,ECU]``, ``--rt-priority`` and ``--wait`` as the plant's and the
+    ECU's arguments. On one shared core the ECU sleeps, and only the plant may spin: two
+    spinning processes on one core would take turns at the scheduler's pace."""
     text = (a.cpu or "").strip().lower()
     if text == "none":
         cores: tuple[int | None, int | None] = (None, None)
@@ -259,10 +271,16 @@ def realtime_pair(a: argparse.Namespace) -> tuple[list[str], list[str]]:
             raise ConfigError(
                 f"--cpu {a.cpu!r}: expected PLANT[,ECU] core numbers or 'none'"
             ) from e
-        if len(given) > 2 or (len(given) == 2 and given[0] == given[1]):
-            raise ConfigError(f"--cpu {a.cpu!r}: expected two different cores PLANT,ECU")
+        if len(given) > 2:
+            raise ConfigError(f"--cpu {a.cpu!r}: expected PLANT[,ECU] core numbers or 'none'")
         cores = pair_cpus(*given)  # each one an allowed core
-    RealtimePolicy(rt_priority=a.rt_priority)  # checked here, before any process starts
+    wait = getattr(a, "wait", "auto")
+    RealtimePolicy(rt_priority=a.rt_priority, wait=wait)  # checked before any process starts
     prio = [] if a.rt_priority is None else ["--rt-priority", str(a.rt_priority)]
-    plant, ecu = (([] if c is None else ["--cpu", str(c)]) + prio for c in cores)
+    shared = cores[0] is not None and cores[0] == cores[1]
+    waits = (wait, "sleep" if shared else wait)
+    plant, ecu = (
+        ([] if c is None else ["--cpu", str(c)]) + prio + ["--wait", w]
+        for c, w in zip(cores, waits, strict=True)
+    )
     return plant, ecu
