@@ -168,8 +168,9 @@ class EcuNode:
         wake-up; past the poll window it sleeps again. With a cycle half in, it polls for the
         rest during the window, then sleeps until shortly before that cycle is overdue.
         Spinning (``--wait spin``), running: 0, a poll, until the plant has been silent for
-        ``realtime.SPIN_IDLE_S``. Otherwise 50 ms, which only paces the status frame and the
-        stop flag.
+        ``realtime.SPIN_IDLE_S``. ``--wait sleep`` never polls: asleep until a frame comes or
+        the cycle is overdue, so a plant on the same core keeps it (``sil --cpu C,C``).
+        Otherwise 50 ms, which only paces the status frame and the stop flag.
         """
         s, p = self.session, self.session.pending
         if s.state != EcuStatusState.RUNNING:
@@ -179,6 +180,8 @@ class EcuNode:
             return 0.0 if now - self._last_rx < realtime.SPIN_IDLE_S else 0.05
         if s.lockstep:
             return 0.05
+        if self.policy.wait == "sleep":
+            return max(p.t_first + OVERDUE_FRACTION * s.dt - now, 0.0) if p is not None else 0.05
         if p is not None:  # the rest of the cycle is microseconds behind: poll for it
             if now - p.t_first < POLL_WINDOW_S:
                 return 0.0

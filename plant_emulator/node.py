@@ -235,6 +235,8 @@ class PlantNode:
             k = core.k
             # the ECU can answer at once only a cycle whose frames all went out
             sent = self._send(s.sensor_frames())
+            if self.spinning:
+                os.sched_yield()  # an ECU on this core, woken by the frames, runs now
             port.release_held()
             self._send(s.keepalive())
             if self.lockstep:

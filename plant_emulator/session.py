@@ -57,6 +57,9 @@ SAME_CYCLE = 2
 SAME_CYCLE_COMMANDS = 2
 #: Receive timestamps this far from the manoeuvre clock are not the frame's own.
 MAX_STAMP_SKEW_S = 60.0
+#: A command's receive stamp later than this after its cycle's frames went out is not a round
+#: trip (a stamp of another clock, or an echo counter wrapped onto an older cycle).
+MAX_RTT_S = 1.0
 
 _EST_SIGNALS = (
     ("vx_hat_mps", "EcuEstimate_VxHat"),
@@ -81,9 +84,17 @@ class Command:
 
 @dataclass
 class PlantTiming:
-    """Round trips, lateness and fallback as the plant saw them."""
+    """Round trips, lateness and fallback as the plant saw them.
+
+    ``rtt``: from the send of a cycle's first sensor frame to the receive timestamp of the
+    command answering it (the kernel's on udp_multicast and SocketCAN), i.e. the round trip
+    on the bus, as candump's timestamps show it. ``answer_seen``: from the start of the cycle's
+    sensor frames until the plant's loop took the command, its own reaction included (it
+    acts on it at the next deadline, so only a late or missing one costs anything).
+    """
 
     rtt: LatencyStats = field(default_factory=LatencyStats)
+    answer_seen: LatencyStats = field(default_factory=LatencyStats)
     late: int = 0
     missing: int = 0
     fallback_cycles: int = 0
@@ -92,6 +103,7 @@ class PlantTiming:
     def report(self) -> dict[str, Any]:
         return {
             "rtt_us": self.rtt.summary(),
+            "answer_seen_us": self.answer_seen.summary(),
             "deadline_misses": self.late + self.missing,
             "late": self.late,
             "missing": self.missing,
@@ -130,6 +142,7 @@ class PlantSession:
         self.est: dict[str, float] = {}
         self.est_fresh = False
         self.send_time: dict[int, float] = {}
+        self.first_frame: dict[int, can.Message] = {}  # stamped by the port when sent
         self.decode_errors = 0
         self.running = False
         self.t0_epoch: float | None = None
@@ -203,6 +216,8 @@ class PlantSession:
             truth = {"PlantTruth_Vx": core.state.v_x, "PlantTruth_Theta": core.road.theta}
             frames.append(enc(dbc.PLANT_TRUTH, truth, counter=c))
         frames.append(enc(dbc.WHEEL_SPEED, {"WheelSpeed_Omega": meas.omega_radps}, counter=c))
+        self.first_frame[k] = frames[0]
+        self.first_frame.pop(k - 64, None)
         return frames
 
     def keepalive(self) -> list[can.Message]:
@@ -350,9 +365,15 @@ class PlantSession:
         s = d.signals
         echo = int(s["BrakeCmd_EchoCounter"])
         # a frame that passed its checks has a round trip even while the E2E state recovers
-        t_sent = self.send_time.pop(cycle_of_echo(self.core.k, echo), None)
+        k_answered = cycle_of_echo(self.core.k, echo)
+        t_sent = self.send_time.pop(k_answered, None)
         if t_sent is not None:
-            self.timing.rtt.add(self.clock() - t_sent)
+            self.timing.answer_seen.add(self.clock() - t_sent)
+        first = self.first_frame.pop(k_answered, None)
+        if first is not None and first.timestamp and msg.timestamp:
+            rtt = float(msg.timestamp) - float(first.timestamp)
+            if 0.0 <= rtt < MAX_RTT_S:  # else a stamp of another clock: not a round trip
+                self.timing.rtt.add(rtt)
         if not verdict.usable:
             return  # E2E state not VALID yet: do not act on it
         self.cmd = Command(

@@ -608,6 +608,11 @@ def test_ecu_sleeps_then_polls_around_the_frames_it_expects() -> None:
         assert node._wait_s() == 0.0  # due (or a little late): poll
         node._last_sensor_ts = now - 0.003
         assert node._wait_s() == 0.05  # long overdue: sleep again
+        node.policy = RealtimePolicy(wait="sleep")  # beside a spinning plant: never poll
+        node._last_sensor_ts = now - 0.0012
+        assert node._wait_s() == 0.05
+        s.pending = PendingCycle(3, 3, now - 0.0001)
+        assert node._wait_s() == pytest.approx(0.8 * s.dt - 0.0001)
     finally:
         bus.shutdown()
 

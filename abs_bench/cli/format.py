@@ -82,7 +82,8 @@ def format_timing(s: dict[str, Any]) -> list[str]:
 def _latency_rows(plant: dict[str, Any], ecu: dict[str, Any]) -> list[str]:
     lines = ["timing:                    p50 us   p99 us  p99.9 us   max us   count"]
     for label, d in (
-        ("  plant RTT sensor->cmd", plant.get("rtt_us")),
+        ("  RTT on the bus", plant.get("rtt_us")),
+        ("  answer seen by the plant", plant.get("answer_seen_us")),
         ("  ECU compute per cycle", ecu.get("compute_us")),
     ):
         if d:
