@@ -6,8 +6,9 @@ per-counter data ID.
 
 Why a hand-written fast path beside cantools: the 1 kHz loop encodes and decodes several frames
 per millisecond, and cantools' per-call overhead (generic dict handling, bitstruct, crccheck) costs
-several µs per frame, ~9 µs per CRC on the development machine. The messages sent at the DBC's
-loop period therefore get a :class:`FastLayout`: the same clipping, rounding, shifting and scaling,
+several µs per frame, ~9 µs per CRC on the development machine (and the ECU's estimate, every
+20th cycle, ~8 µs by cantools). Every message it models therefore gets a :class:`FastLayout`
+(and the ECU's answer a :class:`Packer`): the same clipping, rounding, shifting and scaling,
 laid out once from cantools' own ``Message``/``Signal`` objects (nothing typed in), plus a CRC8
 from a 256-entry table derived from cantools. ``tests/test_fastcodec.py`` proves both equal to
 cantools bit for bit (Hypothesis), and every input the fast path does not model goes to cantools.
@@ -15,7 +16,7 @@ cantools bit for bit (Hypothesis), and every input the fast path does not model 
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal, NamedTuple, cast
 
@@ -152,15 +153,17 @@ class FastLayout:
     fields: tuple[_Field, ...]
     # per field, what encode / decode read, in the order they read it (positional unpacking of
     # a short plain tuple is several times cheaper than NamedTuple attribute reads)
+    _names: tuple[str, ...] = field(init=False, repr=False)
     _encode_steps: tuple[tuple[Any, ...], ...] = field(init=False, repr=False)
     _decode_steps: tuple[tuple[Any, ...], ...] = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         enc = tuple(
-            (f.name, f.minimum, f.maximum, f.kind, f.scale, f.offset, f.to_raw)
+            (f.minimum, f.maximum, f.kind, f.scale, f.offset, f.to_raw)
             + (_range_checked(f), f.raw_min, f.raw_max, f.shift, f.mask)
             for f in self.fields
         )
+        object.__setattr__(self, "_names", tuple(f.name for f in self.fields))
         dec = tuple(
             (f.name, f.kind == _IDENTITY, f.scale, f.offset, f.shift, f.mask, f.sign_bit, f.span)
             for f in self.fields
@@ -221,28 +224,29 @@ class FastLayout:
         return FastLayout("big" if big else "little", int(msg.length), tuple(fields))
 
     def encode(self, values: Mapping[str, Any]) -> bytearray | None:
-        """Payload of physical ``values``, clipped to the DBC range; None: ask cantools.
+        """Payload of physical ``values`` by signal name; None: ask cantools (see :meth:`pack`)."""
+        try:
+            ordered = [values[name] for name in self._names]
+        except KeyError:
+            return None  # a missing signal: cantools raises the error the caller sees
+        return self.pack(ordered)
 
-        Same clipping expression as :meth:`Codec.encode`'s reference path, same rounding as
-        cantools' conversion; ``values`` is not modified.
+    def pack(self, values: Sequence[Any]) -> bytearray | None:
+        """Payload of physical values given in the order of ``fields``; None: ask cantools.
+
+        Clipped to the DBC range with the same expression as :meth:`Codec.encode`'s reference
+        path, rounded as cantools' conversion rounds. :meth:`encode` and :class:`Packer` both
+        pack here.
         """
+        if len(values) != len(self.fields):
+            raise ValueError(f"FastLayout.pack: {len(values)} values for {len(self.fields)} fields")
         word = 0
         try:
-            for (
-                name,
-                lo,
-                hi,
-                kind,
-                scale,
-                offset,
-                to_raw,
-                checked,
-                rmin,
-                rmax,
-                shift,
-                mask,
-            ) in self._encode_steps:
-                v = values[name]
+            for v, (lo, hi, kind, scale, offset, to_raw, checked, rmin, rmax, shift, mask) in zip(
+                values,
+                self._encode_steps,
+                strict=False,  # lengths checked above
+            ):
                 if not isinstance(v, (int, float)):
                     return None
                 # min(max(v, lo), hi) as Codec's reference path writes it, without two calls
@@ -260,9 +264,20 @@ class FastLayout:
                 if checked and (not isinstance(raw, int) or raw < rmin or raw > rmax):
                     return None
                 word |= (raw & mask) << shift  # a raw that is no int raises TypeError here
-        except (KeyError, ValueError, OverflowError, TypeError, ZeroDivisionError):
-            return None  # missing signal, NaN, ...: cantools raises the error the caller sees
+        except (ValueError, OverflowError, TypeError, ZeroDivisionError):
+            return None  # NaN, ...: cantools raises the error the caller sees
         return bytearray(word.to_bytes(self.length, self.byteorder))
+
+    def reordered(self, names: Sequence[str]) -> FastLayout:
+        """This layout with its fields in the order of ``names``; a field not named packs 0.
+
+        For :class:`Packer`, whose caller hands over values in its own order.
+        """
+        by_name = {f.name: f for f in self.fields}
+        unknown = [n for n in names if n not in by_name]
+        if unknown or len(set(names)) != len(names):
+            raise DbcError(f"cannot lay out signals {list(names)}: unknown or repeated {unknown}")
+        return FastLayout(self.byteorder, self.length, tuple(by_name[n] for n in names))
 
     def decode(self, data: bytes | bytearray) -> dict[str, Any]:
         """Physical values of a payload of exactly ``length`` bytes, as cantools decodes them."""
@@ -332,7 +347,7 @@ class MessageSpec:
         return out
 
 
-def _spec(msg: Message, loop_s: float, fast: bool) -> MessageSpec:
+def _spec(msg: Message, fast: bool) -> MessageSpec:
     names = [s.name for s in msg.signals]
     counter = next((n for n in names if n.endswith("_Counter")), None)
     crc = next((n for n in names if n.endswith("_CRC")), None)
@@ -350,7 +365,7 @@ def _spec(msg: Message, loop_s: float, fast: bool) -> MessageSpec:
         if not ok:
             raise DbcError(f"{msg.name} is marked E2E profile 2 but lacks its CRC/counter layout")
     cycle_s = dbc.cycle_time_s(msg)
-    layout = FastLayout.of(msg) if fast and cycle_s <= loop_s else None
+    layout = FastLayout.of(msg) if fast else None
     crc_function = profile2_crc if fast else library_profile2_crc
     return MessageSpec(msg, counter, crc, base, cycle_s, layout, crc_function)
 
@@ -371,23 +386,31 @@ class Decoded(NamedTuple):
 class Codec:
     """DBC-driven codec shared by the plant and the ECU.
 
-    The messages with the DBC's shortest cycle time (the loop period, 1 ms) go through the fast
-    path, the others through cantools. ``fast=False`` sends everything through cantools,
-    CRC included: the reference the fast path is tested and timed against.
+    Every message a :class:`FastLayout` models goes through the fast path, the others (floats,
+    mixed byte orders, multiplexing) through cantools. ``fast=False`` sends everything through
+    cantools, CRC included: the reference the fast path is tested and timed against.
     """
 
     def __init__(self, db: Database | None = None, fast: bool = True) -> None:
         self.db = db or dbc.load_database()
         check_against_dbc(self.db)  # the bench's state names are the DBC's value tables
-        loop_s = min((dbc.cycle_time_s(m) for m in self.db.messages), default=0.0)
-        self.specs = {m.name: _spec(m, loop_s, fast) for m in self.db.messages}
+        self.specs = {m.name: _spec(m, fast) for m in self.db.messages}
         self._by_id = {s.frame_id: s for s in self.specs.values()}
+        self._packers: dict[tuple[str, tuple[str, ...]], Packer] = {}
 
     def spec(self, name: str) -> MessageSpec:
         return self.specs[name]
 
     def spec_for_id(self, frame_id: int) -> MessageSpec | None:
         return self._by_id.get(frame_id)
+
+    def packer(self, name: str, names: tuple[str, ...]) -> Packer:
+        """The :class:`Packer` of message ``name`` taking values in the order ``names``."""
+        key = (name, names)
+        p = self._packers.get(key)
+        if p is None:
+            p = self._packers[key] = Packer(self, name, names)
+        return p
 
     def encode(
         self,
@@ -454,6 +477,53 @@ class Codec:
             crc_ok = payload[0] == spec.crc_of(payload)
         counter = None if spec.counter_signal is None else int(signals[spec.counter_signal])
         return Decoded(spec, signals, counter, crc_ok, float(timestamp))
+
+
+class Packer:
+    """Frames of one message from values in an order the caller names once: the hot-path encode.
+
+    :meth:`Codec.encode` takes a dict and merges the E2E signals into a copy of it for every
+    frame. A packer reorders the message's :class:`FastLayout` once to the caller's ``names``
+    (which must name every signal but the E2E counter and CRC), with the counter last and the
+    CRC packed as 0, then seals it by the table. Whatever the layout does not model, and every
+    message without a layout (``Codec(fast=False)``), goes through :meth:`Codec.encode`, so a
+    frame and an error are exactly those of ``codec.encode(name, dict(zip(names, values)),
+    counter)`` (``tests/test_fastcodec.py``).
+    """
+
+    __slots__ = ("_codec", "_spec", "_names", "_layout", "_counted", "_sealed")
+
+    def __init__(self, codec: Codec, name: str, names: Sequence[str]) -> None:
+        spec = codec.spec(name)
+        e2e = {n for n in (spec.counter_signal, spec.crc_signal) if n is not None}
+        expected = {s.name for s in spec.msg.signals} - e2e
+        if set(names) != expected or len(names) != len(expected):
+            raise DbcError(
+                f"a packer of {name} needs each of {sorted(expected)} once, got {list(names)}"
+            )
+        self._codec, self._spec, self._names = codec, spec, tuple(names)
+        counter = () if spec.counter_signal is None else (spec.counter_signal,)
+        layout = spec.layout
+        self._layout = None if layout is None else layout.reordered(self._names + counter)
+        self._counted = spec.counter_signal is not None
+        self._sealed = spec.data_id_base is not None
+
+    def frame(self, values: tuple[Any, ...], counter: int = 0) -> can.Message:
+        """The frame of ``values`` (in ``names`` order) with alive counter ``counter % 16``."""
+        layout = self._layout
+        data = None
+        if layout is not None:
+            data = layout.pack((*values, counter % 16) if self._counted else values)
+        if data is None:
+            return self._codec.encode(
+                self._spec.name, dict(zip(self._names, values, strict=True)), counter
+            )
+        spec = self._spec
+        if self._sealed:
+            data[0] = spec.crc_of(data)
+        return can.Message(
+            arbitration_id=spec.frame_id, is_extended_id=spec.is_extended_id, data=data
+        )
 
 
 def _cantools_encode(spec: MessageSpec, values: dict[str, Any]) -> bytearray:

@@ -8,12 +8,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, NamedTuple
 
 import can
 
 from abs_bench import dbc
-from abs_bench.codec import Codec
+from abs_bench.codec import Codec, Packer
 
 from .core import EcuCore
 
@@ -62,26 +62,55 @@ def take_values(p: PendingCycle, name: str, s: dict[str, Any]) -> None:
     p.values.update(got)
 
 
+#: The signals of the frames a cycle sends, in the order :class:`OutputPackers` hands them over.
+_ESTIMATE = (
+    "EcuEstimate_VxHat",
+    "EcuEstimate_ThetaHat",
+    "EcuEstimate_Sigma0Hat",
+    "EcuEstimate_Slip",
+    "EcuEstimate_LambdaD",
+    "EcuEstimate_Coasting",
+)
+_COMMAND = ("BrakeCmd_EchoCounter", "BrakeCmd_Torque", "BrakeCmd_AbsActive", "BrakeCmd_Status")
+
+
+class OutputPackers(NamedTuple):
+    """The packers of the frames an ECU cycle sends (:class:`~abs_bench.codec.Packer`)."""
+
+    estimate: Packer
+    command: Packer
+
+    @staticmethod
+    def of(codec: Codec) -> OutputPackers:
+        return OutputPackers(
+            codec.packer(dbc.ECU_ESTIMATE, _ESTIMATE), codec.packer(dbc.BRAKE_CMD, _COMMAND)
+        )
+
+    def encode(
+        self, out: Any, status: int, counter: int, echo: int, est_counter: int | None
+    ) -> list[can.Message]:
+        """The frames one ECU cycle sends: the estimate (when due) first, then the command.
+
+        Booleans and enum members go in as they are: the layout packs them as ``int()`` would.
+        """
+        torque = out.torque_Nm
+        cmd = (echo, torque if math.isfinite(torque) else 0.0, out.abs_active, status)
+        command = self.command.frame(cmd, counter)
+        if est_counter is None:
+            return [command]
+        est = (
+            max(out.v_x_hat, 0.0),
+            out.theta_hat,
+            out.sigma0_hat,
+            out.slip,
+            out.lambda_d,
+            out.coasting,
+        )
+        return [self.estimate.frame(est, est_counter), command]
+
+
 def encode_outputs(
     codec: Codec, out: Any, status: int, counter: int, echo: int, est_counter: int | None
 ) -> list[can.Message]:
-    """The frames one ECU cycle sends: the estimate (when due) first, then the command."""
-    frames: list[can.Message] = []
-    if est_counter is not None:
-        est = {
-            "EcuEstimate_VxHat": max(out.v_x_hat, 0.0),
-            "EcuEstimate_ThetaHat": out.theta_hat,
-            "EcuEstimate_Sigma0Hat": out.sigma0_hat,
-            "EcuEstimate_Slip": out.slip,
-            "EcuEstimate_LambdaD": out.lambda_d,
-            "EcuEstimate_Coasting": int(out.coasting),
-        }
-        frames.append(codec.encode(dbc.ECU_ESTIMATE, est, counter=est_counter))
-    cmd = {
-        "BrakeCmd_EchoCounter": echo,
-        "BrakeCmd_Torque": out.torque_Nm if math.isfinite(out.torque_Nm) else 0.0,
-        "BrakeCmd_AbsActive": int(out.abs_active),
-        "BrakeCmd_Status": int(status),
-    }
-    frames.append(codec.encode(dbc.BRAKE_CMD, cmd, counter=counter))
-    return frames
+    """:meth:`OutputPackers.encode` with the codec's packers."""
+    return OutputPackers.of(codec).encode(out, status, counter, echo, est_counter)

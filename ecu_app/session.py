@@ -52,7 +52,7 @@ from abs_bench.supervision import (
 from abs_bench.timing import LatencyStats
 
 from .core import CycleInput, CycleOutput
-from .cycle import PendingCycle, encode_outputs, make_core, take_values
+from .cycle import OutputPackers, PendingCycle, make_core, take_values
 from .failsafe import Blocked, FailSafe, observer_blocked, pass_through, rolling_omega
 
 log = logging.getLogger(__name__)
@@ -108,6 +108,7 @@ class EcuSession:
         self.recover_cycles = recover_cycles
         self.failsafe = FailSafe(recover_cycles)
         self.core = make_core(strategy, codec)
+        self._packers = OutputPackers.of(codec)
         self.periods = Periods.from_db(codec.db)
         self.dt = self.periods.loop_s
         self.needed = (dbc.WHEEL_SPEED, dbc.LONG_ACCEL) + (
@@ -508,7 +509,7 @@ class EcuSession:
         if p.step % self.periods.estimate_every == 0:
             est_c = self.est_counter
             self.est_counter = (self.est_counter + 1) % 16
-        frames = encode_outputs(self.codec, out, status, self.cmd_counter, p.counter, est_c)
+        frames = self._packers.encode(out, status, self.cmd_counter, p.counter, est_c)
         self.cmd_counter = (self.cmd_counter + 1) % 16
         return frames
 

@@ -148,12 +148,11 @@ def test_corrupted_crc_is_reported(codec):
     assert codec.decode(f).crc_ok is True
 
 
-def test_the_loop_messages_take_the_fast_path(codec):
-    """Chosen by the DBC's cycle time: every message at the loop period, no other."""
-    loop_s = min(s.cycle_s for s in codec.specs.values())
+def test_every_bench_message_takes_the_fast_path(codec):
+    """The bench's DBC has only plain integer signals: every message is laid out fast."""
     fast = {n for n, s in codec.specs.items() if s.layout is not None}
-    assert fast == {n for n, s in codec.specs.items() if s.cycle_s <= loop_s}
-    assert fast == {dbc.WHEEL_SPEED, dbc.LONG_ACCEL, dbc.BRAKE_CMD, dbc.PLANT_TRUTH}
+    assert fast == set(codec.specs)
+    assert {dbc.WHEEL_SPEED, dbc.LONG_ACCEL, dbc.BRAKE_CMD, dbc.ECU_ESTIMATE} <= fast
     assert all(s.layout is None for s in Codec(fast=False).specs.values())
 
 

@@ -22,6 +22,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from abs_bench.codec import _CRC8_TABLE, Codec, MessageSpec, library_profile2_crc, profile2_crc
+from abs_bench.errors import DbcError
 from abs_bench.faults import FaultInjector, parse
 from abs_bench.supervision import Supervisor
 
@@ -66,7 +67,7 @@ _SYNTH_DB = cantools.database.load_string(SYNTH_DBC, database_format="dbc")
 assert isinstance(_SYNTH_DB, Database)
 SYNTH_FAST = Codec(_SYNTH_DB)
 SYNTH_REF = Codec(_SYNTH_DB, fast=False)
-SYNTH_LOOP = ["Big", "Little"]
+SYNTH_LOOP = ["Big", "Little", "Slow"]
 
 PROPERTY = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
@@ -165,6 +166,37 @@ def test_encode_equals_cantools_for_every_counter(name: str, data: st.DataObject
     assert_fast_path_taken(FAST, name, values, 7)
 
 
+@pytest.mark.parametrize("fast", [True, False], ids=["fast", "reference"])
+@pytest.mark.parametrize("name", LOOP)
+@PROPERTY
+@given(data=st.data())
+def test_packer_equals_cantools_for_every_counter(
+    fast: bool, name: str, data: st.DataObject
+) -> None:
+    """A Packer (values in the caller's order, shuffled here) is cantools' encode of the dict."""
+    codec = FAST if fast else REF
+    values = data.draw(signal_dicts(FAST.spec(name)))
+    names = tuple(data.draw(st.permutations(sorted(values))))
+    packer = codec.packer(name, names)
+    for counter in range(16):
+        expected = outcome(REF, name, values, counter)
+        try:
+            frame = packer.frame(tuple(values[n] for n in names), counter)
+        except Exception as e:
+            got: tuple[Any, ...] = ("error", type(e), str(e))
+        else:
+            got = ("ok", bytes(frame.data), frame.arbitration_id, frame.is_extended_id)
+        assert got == expected
+
+
+def test_packer_needs_every_signal_but_the_e2e_ones_once() -> None:
+    cmd = ("BrakeCmd_EchoCounter", "BrakeCmd_Torque", "BrakeCmd_AbsActive", "BrakeCmd_Status")
+    for names in (cmd[:3], (*cmd, "BrakeCmd_Counter"), (*cmd[:3], cmd[0])):
+        with pytest.raises(DbcError):
+            FAST.packer("ABS_BrakeCmd", names)
+    assert FAST.packer("ABS_BrakeCmd", cmd) is FAST.packer("ABS_BrakeCmd", cmd)  # built once
+
+
 @pytest.mark.parametrize("name", SYNTH_LOOP)
 @PROPERTY
 @given(data=st.data())
@@ -200,7 +232,7 @@ def test_errors_and_fallbacks_match(monkeypatch: pytest.MonkeyPatch) -> None:
 
 def test_only_the_modelled_layouts_are_fast() -> None:
     fast = {n for n, s in SYNTH_FAST.specs.items() if s.layout is not None}
-    assert fast == set(SYNTH_LOOP)  # float, mixed byte order and the 10 ms message: cantools
+    assert fast == {*SYNTH_LOOP, "Slow"}  # float and mixed byte order: cantools
 
 
 # --- decode --------------------------------------------------------------------------------

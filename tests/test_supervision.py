@@ -224,8 +224,9 @@ def test_full_scale_signal_is_not_out_of_range(codec: Codec) -> None:
     assert v.outcome is Outcome.OK
 
 
-def test_undecodable(codec: Codec, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_undecodable(monkeypatch: pytest.MonkeyPatch) -> None:
     """A payload cantools cannot unpack (a cantools-path message) is UNDECODABLE."""
+    codec = Codec(fast=False)  # every bench message has a fast layout; this one asks cantools
     spec = codec.spec(dbc.BENCH_CTRL)
     assert spec.layout is None  # decoded by cantools, not by the fast path
     good = codec.encode(
