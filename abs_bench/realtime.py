@@ -99,6 +99,15 @@ class RealtimePolicy:
         return self.wait == "spin"
 
 
+def on_virtual_machine() -> bool:
+    """Whether the CPU says it runs under a hypervisor (``hypervisor`` in /proc/cpuinfo)."""
+    try:
+        with open("/proc/cpuinfo", encoding="ascii", errors="replace") as f:
+            return any(line.startswith("flags") and " hypervisor" in line for line in f.readlines())
+    except OSError:
+        return False
+
+
 def allowed_cpus() -> list[int]:
     """The cores this process may run on, in order."""
     return sorted(os.sched_getaffinity(0))
@@ -198,6 +207,7 @@ class Applied:
             "switch_interval_s": sys.getswitchinterval(),
             "timer_slack_ns": LIBC.timer_slack(),
             "wait": "spin" if self.spinning else "sleep",
+            "virtual_machine": on_virtual_machine(),
             "requested": {
                 "cpu": self.policy.cpu,
                 "rt_priority": self.policy.rt_priority,

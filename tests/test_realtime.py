@@ -21,7 +21,7 @@ from cli_helpers import run_cli
 from abs_bench import realtime
 from abs_bench.bus import BusConfig, resolve
 from abs_bench.cli._common import realtime_pair
-from abs_bench.cli.format import format_summary, format_verdict
+from abs_bench.cli.format import format_hint, format_summary, format_verdict
 from abs_bench.codec import Codec
 from abs_bench.errors import ConfigError, DataError
 from abs_bench.port import Port
@@ -120,6 +120,23 @@ def test_the_table_never_shows_a_degraded_run_as_clean() -> None:
         "deadline_misses": 42,
     }
     assert "realtime: DEGRADED" in format_summary(full, Path("run"))
+
+
+def test_a_degraded_run_on_a_virtual_machine_is_told_the_arrangement_that_holds() -> None:
+    def with_plant(s: dict[str, Any], **process: Any) -> dict[str, Any]:
+        s["timing"]["plant"]["process"] = process
+        return s
+
+    bad = realtime.with_verdict(summary(missing=42))
+    hint = format_hint(with_plant(bad, virtual_machine=True, wait="sleep"))
+    assert hint is not None and "--cpu 0,0 --wait spin" in hint
+    assert format_hint(with_plant(bad, virtual_machine=False, wait="sleep")) is None
+    assert format_hint(with_plant(bad, virtual_machine=True, wait="spin")) is None
+    good = realtime.with_verdict(summary())
+    assert format_hint(with_plant(good, virtual_machine=True, wait="sleep")) is None
+    lock = realtime.with_verdict(summary(mode="lockstep", missing=42))
+    assert format_hint(with_plant(lock, virtual_machine=True, wait="sleep")) is None
+    assert isinstance(realtime.on_virtual_machine(), bool)
 
 
 # ---------------------------------------------------------------------------- scheduling

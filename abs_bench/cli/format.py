@@ -33,6 +33,9 @@ def format_summary(s: dict[str, Any], out: Path) -> str:
     if s.get("aborted"):
         lines.append(f"  ABORTED: {s['aborted']}")
     lines.append(format_verdict(s))
+    hint = format_hint(s)
+    if hint:
+        lines.append(hint)
     lines += format_timing(s)
     return "\n".join(lines)
 
@@ -55,6 +58,21 @@ def format_verdict(s: dict[str, Any]) -> str:
     if v.get("held"):
         return f"  realtime: held ({detail}; limit {100 * v['limit_share']:g} %)"
     return f"  realtime: DEGRADED: {'; '.join(v.get('reasons') or [])}"
+
+
+def format_hint(s: dict[str, Any]) -> str | None:
+    """For a degraded real-time run on a virtual machine with the plant asleep between
+    deadlines: the arrangement that holds best there (a halted vCPU wakes up late)."""
+    v = s.get("realtime_verdict") or {}
+    plant = ((s.get("timing") or {}).get("plant") or {}).get("process") or {}
+    if not v.get("applies") or v.get("held") or not plant.get("virtual_machine"):
+        return None
+    if plant.get("wait") != "sleep":
+        return None
+    return (
+        "  hint: on a virtual machine real time holds best with both processes on one core "
+        "and the plant spinning: sil --cpu 0,0 --wait spin"
+    )
 
 
 def _us(d: dict[str, Any] | None, key: str) -> str:
