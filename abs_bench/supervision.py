@@ -179,13 +179,15 @@ class MessageSupervisor:
         "spec",
         "timeout_factor",
         "timeout_s",
+        "_limit",
         "max_delta_counter",
         "min_ok_init",
         "min_ok_recover",
         "state",
         "lost_total",
         "timeouts",
-        "last",
+        "_last",
+        "_verdict",
         "_counts",
         "_decode",
         "_ranges",
@@ -228,6 +230,7 @@ class MessageSupervisor:
         self.spec = spec
         self.timeout_factor = float(timeout_factor)
         self.timeout_s = self.timeout_factor * spec.cycle_s
+        self._limit = self.timeout_s + _EPS_S  # silence longer than this is a timeout
         self.max_delta_counter = max_delta_counter
         self.min_ok_init = min_ok_init
         self.min_ok_recover = min_ok_recover
@@ -242,7 +245,9 @@ class MessageSupervisor:
         self._counts = [0] * len(_OUTCOMES)
         self.lost_total = 0
         self.timeouts: list[TimeoutRecord] = []
-        self.last: Verdict | None = None
+        # the last frame's decision as plain fields; its Verdict is built when asked for
+        self._last: tuple[int, int, E2EState, Decoded | None, bool] | None = None
+        self._verdict: Verdict | None = None
         self._last_counter: int | None = None
         self._t_counter: float | None = None  # when the counter reference was last moved
         self._skipped = 0  # frames arrived since then that did not move it
@@ -261,6 +266,14 @@ class MessageSupervisor:
     def counts(self) -> dict[Outcome, int]:
         """Frames per outcome since the last reset (every outcome present)."""
         return dict(zip(_OUTCOMES, self._counts, strict=True))
+
+    @property
+    def last(self) -> Verdict | None:
+        """The verdict on the last frame (None before any), the object ``on_frame`` returned."""
+        if self._verdict is None and self._last is not None:
+            code, lost, state, decoded, usable = self._last
+            self._verdict = Verdict(_OUTCOMES[code], lost, state, decoded, usable)
+        return self._verdict
 
     @property
     def timed_out(self) -> bool:
@@ -289,7 +302,7 @@ class MessageSupervisor:
 
     def _expire(self, now: float) -> None:
         t_ref = self._t_ref
-        if self._timed_out or t_ref is None or now - t_ref <= self.timeout_s + _EPS_S:
+        if self._timed_out or t_ref is None or now - t_ref <= self._limit:
             return
         self._timed_out = True
         self._resync = True
@@ -313,7 +326,17 @@ class MessageSupervisor:
         Pass ``decoded`` when the caller already has it (``Codec.decode``) to avoid decoding
         twice; otherwise the codec decodes it here, the same way.
         """
-        self._expire(now)  # a gap poll() did not see is still a timeout
+        self.usable(frame, now, decoded)
+        verdict = self.last
+        assert verdict is not None
+        return verdict
+
+    def usable(self, frame: can.Message, now: float, decoded: Decoded | None = None) -> bool:
+        """:meth:`on_frame` without building its :class:`Verdict` (``last`` builds it): whether
+        the application may use the frame. The receive hot path calls this."""
+        t_ref = self._t_ref  # a gap poll() did not see is still a timeout (_expire's test)
+        if t_ref is not None and not (now - t_ref <= self._limit) and not self._timed_out:
+            self._expire(now)
         data = frame.data
         if len(data) != self._dlc:
             return self._finish(_WRONG_DLC, 0, None, now, None)
@@ -353,7 +376,7 @@ class MessageSupervisor:
 
     def _finish(
         self, code: int, lost: int, decoded: Decoded | None, now: float, counter: int | None
-    ) -> Verdict:
+    ) -> bool:
         self._counts[code] += 1
         self.lost_total += lost
         # OK and LOST are acceptable data. LOST is: the frame passed every check, only its
@@ -391,8 +414,9 @@ class MessageSupervisor:
             self._ok_run = 0
             state = self.state = _INVALID
             usable = False
-        verdict = self.last = Verdict(_OUTCOMES[code], lost, state, decoded, usable)
-        return verdict
+        self._last = (code, lost, state, decoded, usable)
+        self._verdict = None
+        return usable
 
     def _add_missed(self, now: float, counter: int | None) -> None:
         """Add to the running timeout the frames missing since the last counter reference.

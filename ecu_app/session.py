@@ -277,7 +277,7 @@ class EcuSession:
             rx["before_first_counter"] += 1  # a corrupted frame before any cycle: no clock yet
             return out
         rx["supervised"] += 1
-        verdict = inp.sup.on_frame(frame, self.clock.at(self.step, ts), d)
+        usable = inp.sup.usable(frame, self.clock.at(self.step, ts), d)
         self.state = _RUNNING
         if not known or counter is None:
             return out
@@ -285,7 +285,7 @@ class EcuSession:
         if p is None:
             self.pending = p = PendingCycle(counter, self.step, ts)
         p.received |= inp.bit
-        if verdict.usable and d is not None:
+        if usable and d is not None:
             take_values(p, inp.name, d.signals)
         if p.received == self._all_received:
             out += self._flush(ts)
