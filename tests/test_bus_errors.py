@@ -11,13 +11,15 @@ import pytest
 
 from abs_bench.bus import BusConfig, resolve
 from abs_bench.errors import BusError
+from abs_bench.realtime import RealtimePolicy
 from abs_bench.scenario import BUILTIN
 from ecu_app.node import EcuNode
 from plant_emulator.node import PlantNode, PlantOptions
 
 
 class UnpluggedBus(can.BusABC):
-    """A virtual bus that fails like a USB adapter pulled out after ``fail_after`` receives."""
+    """A virtual bus that fails like a USB adapter pulled out after ``fail_after`` frames
+    received (frames, not calls: a spinning node polls many times a cycle)."""
 
     def __init__(self, channel: str, fail_after: int, error_frames: int = 0) -> None:
         self._inner = can.Bus(interface="virtual", channel=channel, ignore_config=True)
@@ -29,10 +31,12 @@ class UnpluggedBus(can.BusABC):
         if self._errors:
             self._errors -= 1
             return can.Message(is_error_frame=True, timestamp=1.0), False
-        self._left -= 1
-        if self._left < 0:
+        if self._left <= 0:
             raise can.CanOperationError("Device not found (USB adapter unplugged)")
-        return self._inner._recv_internal(timeout)
+        msg, filtered = self._inner._recv_internal(timeout)
+        if msg is not None:
+            self._left -= 1
+        return msg, filtered
 
     def send(self, msg, timeout=None):
         self._inner.send(msg, timeout)
@@ -42,8 +46,9 @@ class UnpluggedBus(can.BusABC):
         super().shutdown()
 
 
-@pytest.mark.parametrize("fail_after", [3000])
-def test_unplugged_adapter_keeps_trace_and_summary(tmp_path, fail_after):
+@pytest.mark.parametrize("wait", ["sleep", "spin"])
+def test_unplugged_adapter_keeps_trace_and_summary(tmp_path, wait):
+    fail_after = 3000
     channel = f"abs-bench-{uuid.uuid4().hex}"
     resolved = resolve(BusConfig("virtual", channel, ignore_config=True))
     plant_bus = UnpluggedBus(channel, fail_after, error_frames=3)
@@ -58,7 +63,9 @@ def test_unplugged_adapter_keeps_trace_and_summary(tmp_path, fail_after):
             resolved,
             BUILTIN["low_mu"],
             out,
-            PlantOptions(mode="lockstep", progress=False, run_id=3),
+            PlantOptions(
+                mode="lockstep", progress=False, run_id=3, policy=RealtimePolicy(wait=wait)
+            ),
         )
         with pytest.raises(BusError, match="adapter unplugged"):
             node.run()
