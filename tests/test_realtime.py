@@ -585,6 +585,33 @@ def test_bench_table_quotes_the_json_and_never_invents_a_figure() -> None:
     assert next(v for k, v in got.items() if k.startswith("ECU ready")) == ("not measured", None)
     md = bt.markdown(b)
     assert "CPU X" in md and "0.10, 0.20, 0.30" in md and "| **no** |" in md
+    assert next(v for k, v in got.items() if k.startswith("the platform alone")) == (
+        "not measured",
+        None,
+    )
+    b["realtime"]["schedule"] = "one_core_spin"
+    b["realtime_other_schedules"] = {
+        "two_cores_sleep": {**b["realtime"], "failsafe_events": 3, "schedule": "two_cores_sleep"}
+    }
+    b["platform"] = {
+        "sleep_1ms_one_core": {"share_late_over_500us": 0.002, "share_late_over_2ms": 0.0},
+        "spin_one_core": {"stalls_over_2ms": 0, "seconds": 10.0},
+        "spin_two_cores_at_once": {"stalls_over_2ms": 36},
+    }
+    soaks = [
+        (fig, measured, ok) for fig, _, measured, ok in bt.rows(b) if fig.startswith("real time")
+    ]
+    assert [ok for _, _, ok in soaks] == [True, False]  # each schedule judged on its own
+    assert "one core, the plant spinning" in soaks[0][0] and "one core each" in soaks[1][0]
+    plat = next(m for f, _, m, _ in bt.rows(b) if f.startswith("the platform alone"))
+    assert plat == "0.20 % / 0.00 %; 0 / 36 in 10 s"
+
+
+def test_readme_table_is_the_committed_benchmark_json() -> None:
+    """The README's timing table is bench_table's output for docs/bench/bench.json, verbatim."""
+    root = Path(__file__).resolve().parent.parent
+    b = json.loads((root / "docs" / "bench" / "bench.json").read_text(encoding="utf-8"))
+    assert _bench_table().markdown(b) in (root / "README.md").read_text(encoding="utf-8")
 
 
 def test_ecu_sleeps_then_polls_around_the_frames_it_expects() -> None:
