@@ -57,9 +57,11 @@ WAITS = ("auto", "sleep", "spin")
 core never idles and a process woken on the same core (the ECU beside the plant) runs at once.
 It pays on a virtual machine, where a halted vCPU can take milliseconds to wake up
 (``docs/bench/bench.json``, ``platform``), and in lockstep, where every wake-up is on the
-critical path. ``auto``: spin in lockstep unless a real-time priority is asked, sleep in real
-time. A spinning ``SCHED_FIFO`` loop would be throttled by the kernel (``sched_rt_runtime_us``:
-50 ms of every second), so spinning never runs under ``SCHED_FIFO``.
+critical path. ``auto``: the plant spins in lockstep unless a real-time priority is asked and
+sleeps in real time; an ECU never spins on ``auto``, as it cannot know what paces it (a replay
+or a rig may need the other core), so ``sil`` asks its ECU to spin in lockstep. A spinning
+``SCHED_FIFO`` loop would be throttled by the kernel (``sched_rt_runtime_us``: 50 ms of every
+second), so spinning never runs under ``SCHED_FIFO``.
 """
 
 SPIN_IDLE_S = 0.02

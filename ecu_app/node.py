@@ -156,8 +156,13 @@ class EcuNode:
             applied.restore()
 
     def _spins(self) -> bool:
-        """Spinning in this run (``--wait``; ``auto`` spins in lockstep only)."""
-        return self.policy.spins(self.session.lockstep)
+        """Spinning in this run: only when told (``--wait spin``), never on ``auto``.
+
+        The ECU cannot know what paces it: a replay stimulus or a rig sending in real time
+        needs the other core, and two spinning vCPUs stall each other on a virtual machine.
+        ``sil`` asks its own ECU to spin in lockstep.
+        """
+        return self.policy.wait == "spin"
 
     def _wait_s(self) -> float:
         """How long the next receive may sleep.

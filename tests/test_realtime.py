@@ -165,8 +165,10 @@ def test_cores_are_chosen_apart(monkeypatch: pytest.MonkeyPatch) -> None:
 def test_sil_cpu_argument(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0, 1})
 
-    def ns(cpu: str | None, prio: int | None = None, wait: str = "auto") -> argparse.Namespace:
-        return argparse.Namespace(cpu=cpu, rt_priority=prio, wait=wait)
+    def ns(
+        cpu: str | None, prio: int | None = None, wait: str = "auto", mode: str = "realtime"
+    ) -> argparse.Namespace:
+        return argparse.Namespace(cpu=cpu, rt_priority=prio, wait=wait, mode=mode)
 
     auto = ["--wait", "auto"]
     assert realtime_pair(ns(None)) == (["--cpu", "0", *auto], ["--cpu", "1", *auto])
@@ -178,6 +180,14 @@ def test_sil_cpu_argument(monkeypatch: pytest.MonkeyPatch) -> None:
         ["--cpu", "0", "--wait", "spin"],
         ["--cpu", "0", "--wait", "sleep"],
     )
+    # lockstep, auto: sil asks its ECU to spin (a standalone ECU never does on auto) ...
+    assert realtime_pair(ns(None, mode="lockstep")) == (
+        ["--cpu", "0", *auto],
+        ["--cpu", "1", "--wait", "spin"],
+    )
+    # ... but not with a priority (a spinning SCHED_FIFO loop is throttled), nor on one core
+    assert realtime_pair(ns(None, 5, mode="lockstep"))[1][-2:] == ["--wait", "auto"]
+    assert realtime_pair(ns("0,0", mode="lockstep"))[1][-2:] == ["--wait", "sleep"]
     assert realtime_pair(ns("1,0", wait="sleep")) == (
         ["--cpu", "1", "--wait", "sleep"],
         ["--cpu", "0", "--wait", "sleep"],
@@ -631,12 +641,11 @@ def test_ecu_sleeps_then_polls_around_the_frames_it_expects() -> None:
         s.state, s.lockstep = EcuStatusState.RUNNING, True
         assert node._wait_s() == 0.05  # lockstep, the plant silent: no timer at all
         node._last_rx = now - 0.001
-        assert node._wait_s() == 0.0  # lockstep, frames flowing: --wait auto spins
+        assert node._wait_s() == 0.05  # auto: an ECU never spins (a replay may pace it)
+        node.policy = RealtimePolicy(wait="spin")
+        assert node._wait_s() == 0.0  # told to spin, frames flowing
         node._last_rx = now - 2 * realtime.SPIN_IDLE_S
         assert node._wait_s() == 0.05  # silent for a while: blocks again
-        node.policy = RealtimePolicy(rt_priority=1)
-        node._last_rx = now - 0.001
-        assert node._wait_s() == 0.05  # a real-time priority: auto never spins
         node.policy = RealtimePolicy()
         s.lockstep = False
         s.pending = PendingCycle(3, 3, now - 0.0001)

@@ -50,10 +50,15 @@ def _make_fixtures() -> ModuleType:
 
 @pytest.fixture(scope="module")
 def run(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A short lockstep run recorded by the bench's own writer (python-can, ' R'/' T')."""
+    """A short lockstep run recorded by the bench's own writer (python-can, ' R'/' T').
+
+    Recorded with ``--wait sleep``: ``--onto-bus`` sends it at its recorded pace to a live
+    ECU, and a spinning lockstep run (6x real time) leaves that ECU so little slack that a
+    host stall overflows its udp_multicast receive buffer.
+    """
     out = tmp_path_factory.mktemp("replay") / "run"
     port = random.randrange(50000, 60000, 2)  # conftest's udp_port range, for a module fixture
-    summary = sil(out, port, "--scenario", "high_mu", "--duration", "0.6")
+    summary = sil(out, port, "--scenario", "high_mu", "--duration", "0.6", "--wait", "sleep")
     assert summary["cycles"] > 500
     return out
 

@@ -247,7 +247,11 @@ def add_realtime_args(p: argparse.ArgumentParser, pair: bool = False) -> None:
         help="sleep until shortly before each deadline, then poll; or spin (poll and yield, "
         "the core never idles: for virtual machines, whose idle cores wake late); auto "
         "(default) spins in lockstep, sleeps in real time"
-        + ("; when both processes share a core only the plant spins" if pair else ""),
+        + (
+            "; when both processes share a core only the plant spins"
+            if pair
+            else "; an ECU spins only when told (it cannot know what paces it)"
+        ),
     )
 
 
@@ -278,7 +282,12 @@ def realtime_pair(a: argparse.Namespace) -> tuple[list[str], list[str]]:
     RealtimePolicy(rt_priority=a.rt_priority, wait=wait)  # checked before any process starts
     prio = [] if a.rt_priority is None else ["--rt-priority", str(a.rt_priority)]
     shared = cores[0] is not None and cores[0] == cores[1]
-    waits = (wait, "sleep" if shared else wait)
+    ecu_wait = wait
+    if shared:
+        ecu_wait = "sleep"
+    elif wait == "auto" and getattr(a, "mode", "realtime") == "lockstep" and not prio:
+        ecu_wait = "spin"  # auto spins in lockstep; a standalone ECU never does on its own
+    waits = (wait, ecu_wait)
     plant, ecu = (
         ([] if c is None else ["--cpu", str(c)]) + prio + ["--wait", w]
         for c, w in zip(cores, waits, strict=True)
