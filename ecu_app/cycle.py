@@ -107,10 +107,3 @@ class OutputPackers(NamedTuple):
             out.coasting,
         )
         return [self.estimate.frame(est, est_counter), command]
-
-
-def encode_outputs(
-    codec: Codec, out: Any, status: int, counter: int, echo: int, est_counter: int | None
-) -> list[can.Message]:
-    """:meth:`OutputPackers.encode` with the codec's packers."""
-    return OutputPackers.of(codec).encode(out, status, counter, echo, est_counter)

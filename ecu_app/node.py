@@ -99,7 +99,7 @@ class EcuNode:
             rep = {
                 **s.report(),
                 "faults": self.faults.summary() if self.faults else None,
-                "process": {**self.process, "wait": "spin" if self._spins() else "sleep"},
+                "process": self.process,
                 "own_echo": self.port.echo_report(s.cycles * s.dt or None),
             }
             self.port.reset_echo_stats()

@@ -141,8 +141,8 @@ class PlantSession:
         self.ecu_strategy: str | None = None
         self.est: dict[str, float] = {}
         self.est_fresh = False
-        self.send_time: dict[int, float] = {}
-        self.first_frame: dict[int, can.Message] = {}  # stamped by the port when sent
+        # cycle -> (clock at its start, its first frame: stamped by the port when sent)
+        self.sent: dict[int, tuple[float, can.Message]] = {}
         self.decode_errors = 0
         self.running = False
         self.t0_epoch: float | None = None
@@ -208,16 +208,15 @@ class PlantSession:
         k = core.k
         c = k % 16
         meas = core.sense()
-        self.send_time[k] = self.clock()
-        self.send_time.pop(k - 64, None)
+        t_start = self.clock()
         enc = self.codec.encode
         frames = [enc(dbc.LONG_ACCEL, {"LongAccel_Ax": meas.a_mps2}, counter=c)]
         if self.ecu_strategy == "oracle":
             truth = {"PlantTruth_Vx": core.state.v_x, "PlantTruth_Theta": core.road.theta}
             frames.append(enc(dbc.PLANT_TRUTH, truth, counter=c))
         frames.append(enc(dbc.WHEEL_SPEED, {"WheelSpeed_Omega": meas.omega_radps}, counter=c))
-        self.first_frame[k] = frames[0]
-        self.first_frame.pop(k - 64, None)
+        self.sent[k] = (t_start, frames[0])
+        self.sent.pop(k - 64, None)
         return frames
 
     def keepalive(self) -> list[can.Message]:
@@ -365,15 +364,14 @@ class PlantSession:
         s = d.signals
         echo = int(s["BrakeCmd_EchoCounter"])
         # a frame that passed its checks has a round trip even while the E2E state recovers
-        k_answered = cycle_of_echo(self.core.k, echo)
-        t_sent = self.send_time.pop(k_answered, None)
-        if t_sent is not None:
-            self.timing.answer_seen.add(self.clock() - t_sent)
-        first = self.first_frame.pop(k_answered, None)
-        if first is not None and first.timestamp and msg.timestamp:
-            rtt = float(msg.timestamp) - float(first.timestamp)
-            if 0.0 <= rtt < MAX_RTT_S:  # else a stamp of another clock: not a round trip
-                self.timing.rtt.add(rtt)
+        sent = self.sent.pop(cycle_of_echo(self.core.k, echo), None)
+        if sent is not None:
+            t_start, first = sent
+            self.timing.answer_seen.add(self.clock() - t_start)
+            if first.timestamp and msg.timestamp:
+                rtt = float(msg.timestamp) - float(first.timestamp)
+                if 0.0 <= rtt < MAX_RTT_S:  # else a stamp of another clock: not a round trip
+                    self.timing.rtt.add(rtt)
         if not verdict.usable:
             return  # E2E state not VALID yet: do not act on it
         self.cmd = Command(

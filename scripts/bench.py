@@ -54,7 +54,7 @@ from abs_bench.protocol import BenchState, EcuStatusState
 from abs_bench.scenario import BUILTIN
 from ecu_app import ukf as ukf_mod
 from ecu_app.core import CycleInput
-from ecu_app.cycle import encode_outputs, make_core, quantisation_var
+from ecu_app.cycle import OutputPackers, make_core, quantisation_var
 from ecu_app.session import EcuSession
 from ecu_app.ukf import ConstrainedUKF, state_bounds
 from plant_emulator.core import PlantCore
@@ -168,6 +168,7 @@ def ecu_stages(cycles: int) -> dict[str, object]:
     codec = Codec()
     plant = PlantCore(BUILTIN["high_mu"])
     core = make_core("ukf", codec)
+    packers = OutputPackers.of(codec)
     st: dict[str, list[float]] = {k: [] for k in ("decode", "observer_control", "encode")}
     for k in range(cycles):
         m = plant.sense()
@@ -179,7 +180,7 @@ def ecu_stages(cycles: int) -> dict[str, object]:
         t1 = time.perf_counter()
         out = core.cycle(CycleInput(float(w), float(a)))
         t2 = time.perf_counter()
-        encode_outputs(codec, out, out.status, k % 16, k % 16, k % 16 if k % 20 == 0 else None)
+        packers.encode(out, out.status, k % 16, k % 16, k % 16 if k % 20 == 0 else None)
         t3 = time.perf_counter()
         plant.advance(min(plant.driver_demand_next(), out.torque_Nm))
         for key, v in (("decode", t1 - t0), ("observer_control", t2 - t1), ("encode", t3 - t2)):

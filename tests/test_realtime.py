@@ -16,7 +16,7 @@ from typing import Any
 
 import can
 import pytest
-from cli_helpers import run_cli
+from cli_helpers import run_cli, sil_on
 
 from abs_bench import realtime
 from abs_bench.bus import BusConfig, resolve
@@ -522,32 +522,28 @@ def test_short_realtime_sil_has_verdict_and_scheduling_record(
 def test_realtime_sil_on_one_core_with_the_plant_spinning(tmp_path: Path, udp_port: int) -> None:
     """``--cpu C,C --wait spin``: both on core C, the plant spins, the ECU sleeps beside it."""
     core = realtime.allowed_cpus()[0]
-    out = tmp_path / "spin"
-    proc = run_cli(
-        "sil",
-        "--mode",
-        "realtime",
-        "--scenario",
-        "high_mu",
-        "--duration",
-        "0.5",
-        "--no-plots",
-        "--quiet",
-        "--out",
-        str(out),
+    bus = [
         "--interface",
         "udp_multicast",
         "--ignore-can-config",
         "--bus-option",
         f"port={udp_port}",
+    ]
+    s = sil_on(
+        tmp_path / "spin",
+        bus,
+        "--scenario",
+        "high_mu",
+        "--duration",
+        "0.5",
+        "--no-plots",
         "--cpu",
         f"{core},{core}",
         "--wait",
         "spin",
+        mode="realtime",
         timeout=120,
     )
-    assert proc.returncode == 0, proc.stdout + proc.stderr
-    s = json.loads((out / "summary.json").read_text())
     plant, ecu = s["timing"]["plant"]["process"], s["timing"]["ecu"]["process"]
     assert plant["affinity"] == ecu["affinity"] == [core]
     assert plant["wait"] == "spin" and plant["requested"]["wait"] == "spin"
