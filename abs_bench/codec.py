@@ -151,25 +151,19 @@ class FastLayout:
     byteorder: Literal["little", "big"]  # for int.from_bytes / int.to_bytes
     length: int
     fields: tuple[_Field, ...]
-    # per field, what encode / decode read, in the order they read it (positional unpacking of
-    # a short plain tuple is several times cheaper than NamedTuple attribute reads)
     _names: tuple[str, ...] = field(init=False, repr=False)
-    _encode_steps: tuple[tuple[Any, ...], ...] = field(init=False, repr=False)
-    _decode_steps: tuple[tuple[Any, ...], ...] = field(init=False, repr=False)
+    # pack and decode, unrolled for these fields (see _compile_pack)
+    _pack: Callable[[Sequence[Any]], bytearray | None] = field(
+        init=False, repr=False, compare=False
+    )
+    _decode: Callable[[bytes | bytearray], dict[str, Any]] = field(
+        init=False, repr=False, compare=False
+    )
 
     def __post_init__(self) -> None:
-        enc = tuple(
-            (f.minimum, f.maximum, f.kind, f.scale, f.offset, f.to_raw)
-            + (_range_checked(f), f.raw_min, f.raw_max, f.shift, f.mask)
-            for f in self.fields
-        )
         object.__setattr__(self, "_names", tuple(f.name for f in self.fields))
-        dec = tuple(
-            (f.name, f.kind == _IDENTITY, f.scale, f.offset, f.shift, f.mask, f.sign_bit, f.span)
-            for f in self.fields
-        )
-        object.__setattr__(self, "_encode_steps", enc)
-        object.__setattr__(self, "_decode_steps", dec)
+        object.__setattr__(self, "_pack", _compile_pack(self))
+        object.__setattr__(self, "_decode", _compile_decode(self))
 
     @staticmethod
     def of(msg: Message) -> FastLayout | None:
@@ -240,33 +234,7 @@ class FastLayout:
         """
         if len(values) != len(self.fields):
             raise ValueError(f"FastLayout.pack: {len(values)} values for {len(self.fields)} fields")
-        word = 0
-        try:
-            for v, (lo, hi, kind, scale, offset, to_raw, checked, rmin, rmax, shift, mask) in zip(
-                values,
-                self._encode_steps,
-                strict=False,  # lengths checked above
-            ):
-                if not isinstance(v, (int, float)):
-                    return None
-                # min(max(v, lo), hi) as Codec's reference path writes it, without two calls
-                if lo > v:
-                    v = lo
-                if hi < v:
-                    v = hi
-                raw: int | float
-                if kind == _LINEAR:
-                    raw = round((v - offset) / scale)
-                elif kind == _IDENTITY:
-                    raw = round(v)
-                else:
-                    raw = to_raw(v)
-                if checked and (not isinstance(raw, int) or raw < rmin or raw > rmax):
-                    return None
-                word |= (raw & mask) << shift  # a raw that is no int raises TypeError here
-        except (ValueError, OverflowError, TypeError, ZeroDivisionError):
-            return None  # NaN, ...: cantools raises the error the caller sees
-        return bytearray(word.to_bytes(self.length, self.byteorder))
+        return self._pack(values)
 
     def reordered(self, names: Sequence[str]) -> FastLayout:
         """This layout with its fields in the order of ``names``; a field not named packs 0.
@@ -281,14 +249,74 @@ class FastLayout:
 
     def decode(self, data: bytes | bytearray) -> dict[str, Any]:
         """Physical values of a payload of exactly ``length`` bytes, as cantools decodes them."""
-        word = int.from_bytes(data, self.byteorder)
-        out: dict[str, Any] = {}
-        for name, identity, scale, offset, shift, mask, sign_bit, span in self._decode_steps:
-            raw = (word >> shift) & mask
-            if raw & sign_bit:
-                raw -= span
-            out[name] = raw if identity else raw * scale + offset
-        return out
+        return self._decode(data)
+
+
+def _compile_pack(layout: FastLayout) -> Callable[[Sequence[Any]], bytearray | None]:
+    """``layout``'s pack as one straight-line function, the per-field loop unrolled.
+
+    Why generated code: the loop over fields (unpacking each field's constants, testing its
+    kind) was most of the cost of a 1 kHz frame. Per field it runs exactly the statements the
+    loop ran, with that field's constants bound by name and the branches of other kinds left
+    out, so the arithmetic is the same; ``tests/test_fastcodec.py`` proves it against cantools.
+    """
+    env: dict[str, Any] = {"_LINEAR": _LINEAR}
+    body = []
+    for i, f in enumerate(layout.fields):
+        env.update({f"lo{i}": f.minimum, f"hi{i}": f.maximum, f"to_raw{i}": f.to_raw})
+        env.update({f"scale{i}": f.scale, f"offset{i}": f.offset})
+        v = f"v{i}"
+        body += [
+            f"if not isinstance({v}, (int, float)): return None",
+            # min(max(v, lo), hi) as Codec's reference path writes it, without two calls
+            f"if lo{i} > {v}: {v} = lo{i}",
+            f"if hi{i} < {v}: {v} = hi{i}",
+        ]
+        if f.kind == _LINEAR:
+            body.append(f"raw = round(({v} - offset{i}) / scale{i})")
+        elif f.kind == _IDENTITY:
+            body.append(f"raw = round({v})")
+        else:
+            body.append(f"raw = to_raw{i}({v})")
+        if _range_checked(f):
+            body.append(
+                f"if not isinstance(raw, int) or raw < {f.raw_min} or raw > {f.raw_max}: "
+                "return None"
+            )
+        # a raw value that is no int raises TypeError here
+        body.append(f"word {'|=' if i else '='} (raw & {f.mask}) << {f.shift}")
+    names = ", ".join(f"v{i}" for i in range(len(layout.fields)))
+    src = "\n".join(
+        [
+            "def pack(values):",
+            f"    {names}, = values",
+            "    try:",
+            *(f"        {line}" for line in body),
+            "    except (ValueError, OverflowError, TypeError, ZeroDivisionError):",
+            "        return None  # NaN, ...: cantools raises the error the caller sees",
+            f"    return bytearray(word.to_bytes({layout.length}, {layout.byteorder!r}))",
+        ]
+    )
+    exec(compile(src, f"<FastLayout.pack {[f.name for f in layout.fields]}>", "exec"), env)
+    return cast(Callable[[Sequence[Any]], "bytearray | None"], env["pack"])
+
+
+def _compile_decode(layout: FastLayout) -> Callable[[bytes | bytearray], dict[str, Any]]:
+    """``layout``'s decode as one straight-line function (why: see :func:`_compile_pack`)."""
+    env: dict[str, Any] = {}
+    body = [f"word = int.from_bytes(data, {layout.byteorder!r})"]
+    items = []
+    for i, f in enumerate(layout.fields):
+        env.update({f"scale{i}": f.scale, f"offset{i}": f.offset})
+        body.append(f"r{i} = (word >> {f.shift}) & {f.mask}")
+        if f.sign_bit:
+            body.append(f"if r{i} & {f.sign_bit}: r{i} -= {f.span}")
+        value = f"r{i}" if f.kind == _IDENTITY else f"r{i} * scale{i} + offset{i}"
+        items.append(f"{f.name!r}: {value}")
+    body.append(f"return {{{', '.join(items)}}}")
+    src = "\n".join(["def decode(data):", *(f"    {line}" for line in body)])
+    exec(compile(src, f"<FastLayout.decode {[f.name for f in layout.fields]}>", "exec"), env)
+    return cast(Callable[[bytes | bytearray], dict[str, Any]], env["decode"])
 
 
 # ---------------------------------------------------------------------------------------------

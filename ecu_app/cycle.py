@@ -45,19 +45,26 @@ class PendingCycle:
 
 
 #: The values a usable frame gives a cycle: (key in ``PendingCycle.values``, DBC signal).
-_VALUES: dict[str, tuple[tuple[str, str], ...]] = {
+VALUES: dict[str, tuple[tuple[str, str], ...]] = {
     dbc.WHEEL_SPEED: (("omega", "WheelSpeed_Omega"),),
     dbc.LONG_ACCEL: (("a", "LongAccel_Ax"),),
     dbc.PLANT_TRUTH: (("true_v_x", "PlantTruth_Vx"), ("true_theta", "PlantTruth_Theta")),
 }
 
 
-def take_values(p: PendingCycle, name: str, s: dict[str, Any]) -> None:
-    """Store a usable frame's values in its cycle, unless one is not finite."""
+def take_values(p: PendingCycle, values: tuple[tuple[str, str], ...], s: dict[str, Any]) -> None:
+    """Store a usable frame's ``values`` (its message's :data:`VALUES`) in its cycle, unless one
+    is not finite."""
+    if len(values) == 1:  # the sensor frames: one value each
+        ((key, sig),) = values
+        x = float(s[sig])
+        if math.isfinite(x):  # a DBC integer always is
+            p.values[key] = x
+        return
     got = {}
-    for key, sig in _VALUES.get(name, ()):
+    for key, sig in values:
         x = got[key] = float(s[sig])
-        if not math.isfinite(x):  # a DBC integer always is
+        if not math.isfinite(x):
             return
     p.values.update(got)
 
@@ -87,10 +94,20 @@ class OutputPackers(NamedTuple):
         )
 
     def encode(
-        self, out: Any, status: int, counter: int, echo: int, est_counter: int | None
+        self,
+        out: Any,
+        status: int,
+        counter: int,
+        echo: int,
+        est_counter: int | None,
+        by_priority: bool = False,
     ) -> list[can.Message]:
-        """The frames one ECU cycle sends: the estimate (when due) first, then the command.
+        """The frames one ECU cycle sends: the command and, when due, the estimate.
 
+        ``by_priority`` (real time) orders them by CAN ID, as a CAN controller with both queued
+        sends them: the lower ID wins arbitration (in the bench's DBC, the command). Otherwise
+        (lockstep) the estimate goes first: the lockstep plant closes its cycle on the command,
+        and its ``truth.csv`` records the estimate it heard before that.
         Booleans and enum members go in as they are: the layout packs them as ``int()`` would.
         """
         torque = out.torque_Nm
@@ -106,4 +123,7 @@ class OutputPackers(NamedTuple):
             out.lambda_d,
             out.coasting,
         )
-        return [self.estimate.frame(est, est_counter), command]
+        estimate = self.estimate.frame(est, est_counter)
+        if by_priority and command.arbitration_id < estimate.arbitration_id:
+            return [command, estimate]
+        return [estimate, command]

@@ -52,7 +52,7 @@ from abs_bench.supervision import (
 from abs_bench.timing import LatencyStats
 
 from .core import CycleInput, CycleOutput
-from .cycle import OutputPackers, PendingCycle, make_core, take_values
+from .cycle import VALUES, OutputPackers, PendingCycle, make_core, take_values
 from .failsafe import Blocked, FailSafe, observer_blocked, pass_through, rolling_omega
 
 log = logging.getLogger(__name__)
@@ -88,6 +88,7 @@ class _Input(NamedTuple):
     spec: MessageSpec
     bit: int  # its bit in ``PendingCycle.received``
     sup: MessageSupervisor
+    values: tuple[tuple[str, str], ...]  # what a usable frame gives its cycle (cycle.VALUES)
 
 
 class EcuSession:
@@ -108,6 +109,7 @@ class EcuSession:
         self.recover_cycles = recover_cycles
         self.failsafe = FailSafe(recover_cycles)
         self.core = make_core(strategy, codec)
+        self._oracle = strategy == "oracle"
         self._packers = OutputPackers.of(codec)
         self.periods = Periods.from_db(codec.db)
         self.dt = self.periods.loop_s
@@ -117,7 +119,8 @@ class EcuSession:
         self.sup = Supervisor(codec, self.needed, timeout_factor)
         self._sups = tuple(self.sup[n] for n in self.needed)
         self._inputs = {
-            s.spec.frame_id: _Input(s.name, s.spec, 1 << i, s) for i, s in enumerate(self._sups)
+            s.spec.frame_id: _Input(s.name, s.spec, 1 << i, s, VALUES.get(s.name, ()))
+            for i, s in enumerate(self._sups)
         }
         self._all_received = (1 << len(self.needed)) - 1  # PendingCycle.received when complete
         self.omega_rolling = rolling_omega(self.core.op)
@@ -221,7 +224,10 @@ class EcuSession:
 
         Never raises on data: whatever a frame holds ends as a verdict, a count or fail-safe.
         """
-        now = self._sane_now(now)
+        if type(now) is float and -MAX_TIME_S < now < MAX_TIME_S:
+            self.now = now  # _sane_now's test, without its call for the common case
+        else:
+            now = self._sane_now(now)
         try:
             return self._on_frame(frame, now)
         except BusError:
@@ -256,19 +262,22 @@ class EcuSession:
         return now
 
     def _on_frame(self, frame: can.Message, now: float) -> list[can.Message]:
+        """The receive hot path: every step of a consumed frame in one function (1 kHz x 2)."""
         inp = self._inputs.get(frame.arbitration_id)
         if inp is None:
             return self._other_frame(frame, now)
-        try:
-            d: Decoded | None = self.codec.decode_payload(inp.spec, frame.data, frame.timestamp)
-        except FrameDecodeError:
-            d = None
         rx = self.rx
         if self.state == _IDLE:
             rx["no_run"] += 1
             return []
+        try:
+            d: Decoded | None = self.codec.decode_payload(inp.spec, frame.data, frame.timestamp)
+        except FrameDecodeError:
+            d = None
         self.t_seen = now
-        ts = self._stamp(frame, now)
+        ts = frame.timestamp
+        if not (type(ts) is float and ts and -MAX_STAMP_SKEW_S <= ts - now <= MAX_STAMP_SKEW_S):
+            ts = self._stamp(frame, now)
         out: list[can.Message] = []
         # a corrupted frame's counter is not trusted; it is counted, not used
         counter = d.counter if d is not None and d.crc_ok is not False else None
@@ -286,7 +295,7 @@ class EcuSession:
             self.pending = p = PendingCycle(counter, self.step, ts)
         p.received |= inp.bit
         if usable and d is not None:
-            take_values(p, inp.name, d.signals)
+            take_values(p, inp.values, d.signals)
         if p.received == self._all_received:
             out += self._flush(ts)
         return out
@@ -445,19 +454,30 @@ class EcuSession:
             self.truth = (v["true_v_x"], v["true_theta"])
         if not core.started:
             core.k = p.step  # keep the ECU's manoeuvre clock on the plant's cycles
-        blocked = blocked or observer_blocked(core, self.truth, v, have_y, self.omega_rolling)
-        self.failsafe.update(
-            t,
-            [s.name for s in sups if s.timed_out],  # timed out
-            [s for s in sups if s.state is not _VALID],  # invalid
-            blocked,
-        )
+        if blocked is None and (not core.started or self._oracle):
+            blocked = observer_blocked(core, self.truth, v, have_y, self.omega_rolling)
+        fs = self.failsafe
+        # all valid (so none timed out: a timeout invalidates) while no fail-safe is on: the
+        # update would change nothing, so the 1 kHz steady state skips building its lists
+        if not (blocked is None and fs.mode is _DRIVER_BRAKE and self._all_valid()):
+            fs.update(
+                t,
+                [s.name for s in sups if s.timed_out],  # timed out
+                [s for s in sups if s.state is not _VALID],  # invalid
+                blocked,
+            )
         out = self._decide(t, v, have_y, blocked)
         self.cycles += 1
         self.coasted += out.coasting
         frames = self._encode(p, out)
         self.compute.add(time.perf_counter() - t_start)
         return frames
+
+    def _all_valid(self) -> bool:
+        for s in self._sups:  # noqa: SIM110 - all() of a generator costs twice this, per cycle
+            if s.state is not _VALID:
+                return False
+        return True
 
     def _coast_gap(self, step: int) -> Blocked | None:
         """Coast the cycles between the last one run and ``step`` that got no frames at all.
@@ -509,7 +529,9 @@ class EcuSession:
         if p.step % self.periods.estimate_every == 0:
             est_c = self.est_counter
             self.est_counter = (self.est_counter + 1) % 16
-        frames = self._packers.encode(out, status, self.cmd_counter, p.counter, est_c)
+        frames = self._packers.encode(
+            out, status, self.cmd_counter, p.counter, est_c, not self.lockstep
+        )
         self.cmd_counter = (self.cmd_counter + 1) % 16
         return frames
 

@@ -407,6 +407,10 @@ def run_facts(s: dict[str, Any]) -> dict[str, Any]:
         "late_missing_share": s["deadline_miss_share"],
         "failsafe_events": len(ecu.get("failsafe_events") or []),
         "fallback_events": len(t["plant"].get("fallback_events") or []),
+        # the events themselves (first 20 of each): when and why, to trace a degraded run
+        # against the platform without running it again
+        "failsafe_event_log": (ecu.get("failsafe_events") or [])[:20],
+        "fallback_event_log": (t["plant"].get("fallback_events") or [])[:20],
         "verdict": s.get("realtime"),
         "reasons": v.get("reasons"),
         "rtt_us": _lat(t["plant"]["rtt_us"]),

@@ -89,6 +89,24 @@ def run_cycles(ecu: EcuSession, ks: range, omega: float, **kw: Any) -> list[int]
 
 
 # ---------------------------------------------------------------------------- the ECU
+@pytest.mark.parametrize("lockstep", [True, False])
+def test_the_estimate_goes_out_in_the_order_of_the_mode(lockstep: bool) -> None:
+    """Real time: the command first (its lower CAN ID wins arbitration on a real bus).
+    Lockstep: the estimate first, so the plant has heard it when the command closes its cycle."""
+    ecu = EcuSession(CODEC, "ukf")
+    feed(ecu, [bench(BenchState.WAITING_FOR_ECU, lockstep=lockstep)])
+    feed(ecu, [bench(BenchState.RUNNING, lockstep=lockstep)])
+    orders = []
+    for k in range(41):
+        out = feed(ecu, sensors(k, 90.0), now=100.0 + k * 1e-3)
+        orders.append([CODEC.decode(f).spec.name for f in out])
+    with_estimate = [o for o in orders if len(o) == 2]
+    assert len(with_estimate) == 3  # cycles 0, 20 and 40: the estimate's 20 ms
+    rt = [dbc.BRAKE_CMD, dbc.ECU_ESTIMATE]
+    assert all(o == (rt[::-1] if lockstep else rt) for o in with_estimate)
+    assert CODEC.spec(dbc.BRAKE_CMD).frame_id < CODEC.spec(dbc.ECU_ESTIMATE).frame_id
+
+
 def test_standstill_start_is_failsafe_with_a_reason_then_recovers_when_rolling() -> None:
     ecu = started()
     thr = rolling_omega(ecu.core.op)
