@@ -411,6 +411,9 @@ class Decoded(NamedTuple):
     timestamp: float
 
 
+_new_tuple = tuple.__new__
+
+
 class Codec:
     """DBC-driven codec shared by the plant and the ECU.
 
@@ -490,7 +493,7 @@ class Codec:
             raise FrameDecodeError(f"{spec.name}: DLC {len(payload)} where the DBC says {spec.dlc}")
         layout = spec.layout
         if layout is not None:
-            signals = layout.decode(payload)  # reads the payload as it is: no copy
+            signals = layout._decode(payload)  # reads the payload as it is: no copy
         else:
             data = bytes(payload)  # cantools wants bytes
             try:
@@ -501,10 +504,12 @@ class Codec:
             except Exception as e:
                 raise FrameDecodeError(f"{spec.name}: cannot decode {data.hex()}: {e}") from e
         crc_ok = None
-        if spec.data_id_base is not None:
-            crc_ok = payload[0] == spec.crc_of(payload)
+        base = spec.data_id_base
+        if base is not None:  # crc_of, inlined: this runs for every received frame
+            crc_ok = payload[0] == spec.crc_function(payload, (base + (payload[1] & 0x0F)) % 256)
         counter = None if spec.counter_signal is None else int(signals[spec.counter_signal])
-        return Decoded(spec, signals, counter, crc_ok, float(timestamp))
+        # tuple.__new__ is Decoded(...) without the NamedTuple's Python-level __new__
+        return _new_tuple(Decoded, (spec, signals, counter, crc_ok, float(timestamp)))
 
 
 class Packer:

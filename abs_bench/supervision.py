@@ -294,7 +294,9 @@ class MessageSupervisor:
         A gap first noticed by a late frame in :meth:`on_frame` is reported by the next poll, so
         that counting True results counts every timeout.
         """
-        self._expire(now)
+        t_ref = self._t_ref  # _expire's test, without its call while nothing expires
+        if t_ref is not None and not (now - t_ref <= self._limit) and not self._timed_out:
+            self._expire(now)
         if self._unreported:
             self._unreported -= 1
             return True

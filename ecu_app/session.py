@@ -444,7 +444,7 @@ class EcuSession:
         core = self.core
         t = p.step * self.dt if self.lockstep else self.clock.at(self.step, ts)
         self.t_last = t
-        blocked = self._coast_gap(p.step)
+        blocked = self._coast_gap(p.step) if core.started and p.step > core.k else None
         sups = self._sups
         for s in sups:
             s.poll(t)
