@@ -524,7 +524,7 @@ class Packer:
     counter)`` (``tests/test_fastcodec.py``).
     """
 
-    __slots__ = ("_codec", "_spec", "_names", "_layout", "_counted", "_sealed")
+    __slots__ = ("_codec", "_spec", "_names", "_layout", "_counted", "_crc_base")
 
     def __init__(self, codec: Codec, name: str, names: Sequence[str]) -> None:
         spec = codec.spec(name)
@@ -539,21 +539,24 @@ class Packer:
         layout = spec.layout
         self._layout = None if layout is None else layout.reordered(self._names + counter)
         self._counted = spec.counter_signal is not None
-        self._sealed = spec.data_id_base is not None
+        self._crc_base = spec.data_id_base  # None: not E2E protected
 
     def frame(self, values: tuple[Any, ...], counter: int = 0) -> can.Message:
         """The frame of ``values`` (in ``names`` order) with alive counter ``counter % 16``."""
         layout = self._layout
         data = None
         if layout is not None:
-            data = layout.pack((*values, counter % 16) if self._counted else values)
+            # the layout's unrolled pack itself: it raises ValueError for a wrong count, as
+            # FastLayout.pack does
+            data = layout._pack((*values, counter % 16) if self._counted else values)
         if data is None:
             return self._codec.encode(
                 self._spec.name, dict(zip(self._names, values, strict=True)), counter
             )
         spec = self._spec
-        if self._sealed:
-            data[0] = spec.crc_of(data)
+        base = self._crc_base
+        if base is not None:  # crc_of, inlined
+            data[0] = spec.crc_function(data, (base + (data[1] & 0x0F)) % 256)
         return can.Message(
             arbitration_id=spec.frame_id, is_extended_id=spec.is_extended_id, data=data
         )

@@ -334,7 +334,8 @@ class EcuSession:
             return True
         delta = counter_step(counter, self.last_counter)
         if 0 < delta <= 8:
-            out += self._flush(ts)  # the rest of the previous cycle never came
+            if self.pending is not None:
+                out += self._flush(ts)  # the rest of the previous cycle never came
             self.step += delta
             self.last_counter = counter
             return True
