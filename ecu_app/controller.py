@@ -1,18 +1,22 @@
 """Wheel-slip control (SPEC section 4): reference slip map, PI with anti-windup, activation.
 
-Pure logic on Python floats, no numpy: it runs once per 1 ms cycle, where a numpy call on a
-scalar costs more than the whole controller. The ECU runner feeds it the observer's estimates
-and its clock.
+The law itself is compiled (``ecu_app.control_kernels``), because the ECU runs it in the same
+numba call as the observer step; :class:`SlipController` is its stateful shell, for callers
+that run it alone (the fail-safe pass-through, tests, an observer that is not ours). The ECU
+runner feeds it the observer's estimates and its clock.
 """
 
 from __future__ import annotations
 
-from bisect import bisect_right
 from functools import lru_cache
 from typing import NamedTuple
 
-from abs_bench.model import driver_demand, slip, steady_state_mu
+import numpy as np
+
+from abs_bench.model import steady_state_mu
 from abs_bench.params import ActuatorParams, ControllerParams, VehicleParams
+
+from . import control_kernels as ck
 
 #: Where the computed map is taken (SPEC 4): the steady-state mu(lambda) curve at 15 m/s, with
 #: Table I's tyre stiffness (the ECU's nominal model; its sigma0 estimate starts elsewhere on
@@ -24,11 +28,19 @@ SLIP_MAP_THETA_RANGE = (0.5, 5.0)
 SLIP_MAP_THETA_STEP = 0.005
 
 
-class SlipMap(NamedTuple):
-    """lambda_d(theta) on a fine theta grid, computed once from the model (:func:`slip_map`)."""
+class SlipMap:
+    """lambda_d(theta) on a fine theta grid, computed once from the model (:func:`slip_map`).
 
-    theta: tuple[float, ...]
-    lam: tuple[float, ...]
+    ``theta``, ``lam`` as tuples; ``xs``, ``ys`` the same as the float64 arrays the kernels
+    take (do not write to them: the map is shared).
+    """
+
+    __slots__ = ("theta", "lam", "xs", "ys")
+
+    def __init__(self, theta: tuple[float, ...], lam: tuple[float, ...]) -> None:
+        self.theta, self.lam = theta, lam
+        self.xs = np.array(theta, dtype=np.float64)
+        self.ys = np.array(lam, dtype=np.float64)
 
 
 @lru_cache(maxsize=8)
@@ -47,8 +59,6 @@ def slip_map(
     neighbours (the curve is smooth there, so the refinement is good to ~1e-6). Cached: every
     ECU with the same vehicle parameters shares one map, built in well under a second.
     """
-    import numpy as np  # start-up only: the hot path below is plain floats
-
     lo, hi = theta_range
     n = round((hi - lo) / theta_step) + 1
     thetas = np.linspace(lo, hi, n)
@@ -69,17 +79,10 @@ def reference_slip(theta_hat: float, m: SlipMap) -> float:
     """lambda_d = f(theta_hat): the slip at the peak of the steady-state mu curve at 15 m/s.
 
     Linear between the points of the fine map, held constant beyond its ends (as
-    ``np.interp``); a bisect on precomputed tuples, because this runs every 1 ms.
+    ``np.interp``); NaN gives NaN. The compiled ``control_kernels.reference_slip``, which the
+    ECU's cycle runs inside its kernel.
     """
-    xs, ys = m.theta, m.lam
-    if theta_hat <= xs[0]:
-        return ys[0]
-    if theta_hat >= xs[-1]:
-        return ys[-1]
-    i = bisect_right(xs, theta_hat)  # xs[i-1] <= theta_hat < xs[i]; NaN falls through to NaN
-    i = min(max(i, 1), len(xs) - 1)
-    x0, y0 = xs[i - 1], ys[i - 1]
-    return (ys[i] - y0) / (xs[i] - x0) * (theta_hat - x0) + y0
+    return ck.reference_slip(float(theta_hat), m.xs, m.ys)
 
 
 class ControlOutput(NamedTuple):
@@ -101,25 +104,57 @@ class SlipController:
     magnitude or the rate limit, and the command never asks for more than the actuator does.
     """
 
-    def __init__(self, cp: ControllerParams, ap: ActuatorParams, vp: VehicleParams) -> None:
+    def __init__(
+        self,
+        cp: ControllerParams,
+        ap: ActuatorParams,
+        vp: VehicleParams,
+        m: SlipMap | None = None,
+    ) -> None:
         self.cp, self.ap, self.vp = cp, ap, vp
-        dt = cp.dt_s
-        # per-cycle constants, read once (products as ``step`` wrote them: same floats)
-        self._dt = dt
-        self._dec = ap.dM_dec_Nmps * dt  # the rate window's step down and up
-        self._inc = ap.dM_inc_Nmps * dt
-        self._m_max = ap.M_b_max_Nm
-        self._r = vp.r_m
-        self._kp, self._ki = cp.Kp_Nms_per_rad, cp.Ki_Nm_per_rad
-        self._slope = self._kp + self._ki * dt  # dM/de < 0
-        self._v_handback = cp.handback_speed_mps
-        self.reset()
+        # lambda_d(theta) from the model, once (SPEC 4); cached across ECUs with these params
+        self.slip_map = (
+            m if m is not None else slip_map(vp, cp.slip_map_speed_mps, cp.slip_map_sigma0_per_m)
+        )
+        self.c = ck.pack_controller(cp, ap, vp, self.slip_map.xs, self.slip_map.ys)
+        """State, constants and map of the compiled law (``control_kernels``' layout)."""
 
     def reset(self) -> None:
-        self.active = False
-        self.finished = False
-        self.integral = 0.0
-        self.torque = 0.0
+        c = self.c
+        c[ck.S_ACTIVE] = c[ck.S_FINISHED] = c[ck.S_INTEGRAL] = c[ck.S_TORQUE] = 0.0
+
+    # the state lives in the kernel's array: these read and write it there
+    @property
+    def active(self) -> bool:
+        return bool(self.c[ck.S_ACTIVE])
+
+    @active.setter
+    def active(self, value: bool) -> None:
+        self.c[ck.S_ACTIVE] = 1.0 if value else 0.0
+
+    @property
+    def finished(self) -> bool:
+        return bool(self.c[ck.S_FINISHED])
+
+    @finished.setter
+    def finished(self, value: bool) -> None:
+        self.c[ck.S_FINISHED] = 1.0 if value else 0.0
+
+    @property
+    def integral(self) -> float:
+        return float(self.c[ck.S_INTEGRAL])
+
+    @integral.setter
+    def integral(self, value: float) -> None:
+        self.c[ck.S_INTEGRAL] = value
+
+    @property
+    def torque(self) -> float:
+        return float(self.c[ck.S_TORQUE])
+
+    @torque.setter
+    def torque(self, value: float) -> None:
+        self.c[ck.S_TORQUE] = value
 
     def step(
         self,
@@ -134,35 +169,8 @@ class SlipController:
         ``allow_abs=False`` (data invalid or timed out, or the `locked` strategy) leaves ABS
         control and passes the driver's demand through, rate-limited like the actuator.
         """
-        dt, v_handback = self._dt, self._v_handback
-        lam = slip(omega, v_x_hat, self.vp)
-        omega_d = v_x_hat * (1.0 - lambda_d) / self._r
-        if self.active and (v_x_hat < v_handback or not allow_abs):
-            self.active = False
-            self.finished = v_x_hat < v_handback
-        if (
-            not self.active
-            and allow_abs
-            and not self.finished
-            and lam > self.cp.activation_slip
-            and v_x_hat >= v_handback
-        ):
-            self.active = True
-            # bumpless start: choose I so that the PI output equals the torque applied now
-            e0 = omega_d - omega
-            self.integral = (self.torque - self._kp * e0) / self._ki - e0 * dt
-        # the actuator's window: [M_prev - dM_dec*dt, M_prev + dM_inc*dt] within [0, M_max]
-        lo = max(0.0, self.torque - self._dec)
-        hi = min(self._m_max, self.torque + self._inc)
-        if self.active:
-            kp, ki, slope = self._kp, self._ki, self._slope
-            base = ki * self.integral
-            e = omega_d - omega
-            e_lo = (hi - base) / slope  # e giving the highest allowed torque
-            e_hi = (lo - base) / slope  # e giving the lowest allowed torque
-            e_aw = min(max(e, e_lo), e_hi)
-            self.integral += e_aw * dt
-            self.torque = min(max(kp * e_aw + ki * self.integral, lo), hi)
-        else:
-            self.torque = min(max(driver_demand(t_s + dt, self.ap), lo), hi)
-        return ControlOutput(self.torque, self.active, lambda_d, lam, omega_d)
+        lambda_d = float(lambda_d)
+        torque, active, lam, omega_d = ck.control_step(
+            self.c, float(t_s), float(omega), float(v_x_hat), lambda_d, bool(allow_abs)
+        )
+        return ControlOutput(torque, active, lambda_d, lam, omega_d)

@@ -10,20 +10,26 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 from abs_bench.errors import ConfigError, DataError, ObserverDivergedError
-from abs_bench.model import driver_demand, slip
+from abs_bench.model import driver_demand
 from abs_bench.params import ControllerParams, ObserverParams
 from abs_bench.protocol import STRATEGIES, BrakeStatus
 
+from . import control_kernels as ck
 from . import ukf as ukf_mod
-from .controller import SlipController, reference_slip, slip_map
+from .controller import SlipController
 from .ukf import ConstrainedUKF
+from .ukf_kernels import ecu_step
 
-# Enum members read once: a lookup on the Enum class is Python-level code, run every cycle here.
-_ABS_CONTROL, _FINISHED = BrakeStatus.ABS_CONTROL, BrakeStatus.FINISHED
-_DRIVER_BRAKE = BrakeStatus.DRIVER_BRAKE
+# control_cycle's brake status codes as the Enum members (read once: an Enum lookup is slow)
+_STATUS = {
+    ck.DRIVER_BRAKE: BrakeStatus.DRIVER_BRAKE,
+    ck.ABS_CONTROL: BrakeStatus.ABS_CONTROL,
+    ck.FINISHED: BrakeStatus.FINISHED,
+}
+_STATUS_OF = tuple(_STATUS[i] for i in range(len(_STATUS)))
 
 
 class CycleInput(NamedTuple):
@@ -76,13 +82,11 @@ class EcuCore:
         self.strategy = strategy
         self.op = observer or ObserverParams()
         self.cp = controller or ControllerParams(dt_s=self.op.dt_s)
-        self.ukf = ConstrainedUKF(self.op, quantisation_var=quantisation_var)
         self.ctrl = SlipController(self.cp, self.op.actuator, self.op.vehicle)
+        self.ukf = ConstrainedUKF(self.op, quantisation_var=quantisation_var)
         self.torque_lsb = torque_lsb
-        # lambda_d(theta) from the model, once (SPEC 4); cached across ECUs with these params
-        self.slip_map = slip_map(
-            self.op.vehicle, self.cp.slip_map_speed_mps, self.cp.slip_map_sigma0_per_m
-        )
+        self.slip_map = self.ctrl.slip_map  # lambda_d(theta), shared by ECUs with these params
+        self._dt = self.op.dt_s
         self.torque_source: TorqueSource | None = None
         self._abs_strategy = strategy != "locked"  # the locked strategy never allows ABS
         self.start()
@@ -102,6 +106,22 @@ class EcuCore:
         """
         self.torque_source = source
 
+    @property
+    def ukf(self) -> Any:
+        """The observer: our ConstrainedUKF, or one with its ``reset``/``update``/``step``/``x``.
+
+        With ours and the ukf strategy, a cycle is one kernel call (``ukf_kernels.ecu_step``);
+        any other observer steps on its own and the compiled control follows in a second call.
+        """
+        return self._ukf
+
+    @ukf.setter
+    def ukf(self, observer: Any) -> None:
+        self._ukf = observer
+        self._fused: tuple[Any, ...] | None = None
+        if type(observer) is ConstrainedUKF and self.strategy == "ukf":
+            self._fused = (*observer.kernel_arrays, self.ctrl.c)
+
     @staticmethod
     def warm_up() -> float:
         """Compile or load every kernel the cycle runs; the seconds. Call before going ready."""
@@ -116,10 +136,6 @@ class EcuCore:
         self.omega_filt = 0.0
         self.last_omega = 0.0
         self.applied = 0.0  # follow_torque: the plant's applied torque as this ECU models it
-        # this cycle's control target (``_target``): speed, wheel speed, slip
-        self.v_ctrl = 0.0
-        self.omega_ctrl = 0.0
-        self.lambda_d = 0.0
 
     @property
     def t_s(self) -> float:
@@ -128,50 +144,102 @@ class EcuCore:
     def cycle(self, inp: CycleInput, allow_abs: bool = True) -> CycleOutput:
         """One cycle: observer predict/update with last cycle's torque, then control.
 
-        Plain float arithmetic except the one observer kernel call: this runs every 1 ms. The
-        steps hand their results over in attributes, not tuples, so a cycle allocates no more
-        than the filter's output list and the ``CycleOutput``.
+        Runs every 1 ms. With our filter and the ukf strategy, observer step, reference slip,
+        control and quantisation are one kernel call (``ecu_step``), and the Python around it
+        is kept to reading the inputs and building the ``CycleOutput``; otherwise
+        :meth:`_cycle_apart` runs the same steps in two calls.
         """
-        vp = self.op.vehicle
+        omega_meas, a_meas = inp.omega_meas, inp.a_meas
+        fused = self._fused
+        if omega_meas is None or a_meas is None:
+            has_y, y0, y1 = False, 0.0, 0.0
+        else:
+            has_y, y0, y1 = True, omega_meas, a_meas
+            # the kernel takes floats only; anything else goes the checked way
+            if type(y0) is not float or type(y1) is not float:
+                fused = None
+        if fused is None or not self.started:
+            return self._cycle_apart(inp, allow_abs)
+        if has_y:
+            self.last_omega = y0
+        u = self.last_torque if self.torque_source is None else float(self._followed_torque())
+        x, P, chi_f, chi, ws, cfg, vp, c = fused
+        st, cmd, active, code, slip_hat, lambda_d, om, v, a, z, th, s0 = ecu_step(
+            x,
+            P,
+            chi_f,
+            chi,
+            ws,
+            cfg,
+            vp,
+            u,
+            has_y,
+            y0,
+            y1,
+            c,
+            self.k * self._dt,
+            True if allow_abs and self._abs_strategy else False,  # noqa: SIM210 - no call
+            self.torque_lsb,
+        )
+        if st:
+            self._failed(st, cmd, u, (omega_meas, a_meas))
+        self.last_torque = cmd
+        self.k += 1
+        return CycleOutput(
+            cmd, active, _STATUS_OF[code], v, th, s0, slip_hat, lambda_d, not has_y, om, a, z
+        )
+
+    def _cycle_apart(self, inp: CycleInput, allow_abs: bool) -> CycleOutput:
+        """The cycle as two calls: the observer's own step, then ``control_cycle``."""
         omega_meas, a_meas = inp.omega_meas, inp.a_meas
         y = None if omega_meas is None or a_meas is None else (omega_meas, a_meas)
         omega_hat, v_hat, a_hat, z_hat, theta_hat, sigma0_hat = self._observe(y)
-        self._target(inp, omega_hat, v_hat, theta_hat)
-        lambda_d = self.lambda_d
-        out = self.ctrl.step(
-            self.k * self.op.dt_s,
-            self.omega_ctrl,
-            self.v_ctrl,
-            lambda_d,
-            allow_abs and self._abs_strategy,
+        v_ctrl, omega_ctrl, theta_ctrl, lambda_fixed = self._target(
+            inp, omega_hat, v_hat, theta_hat
         )
-        # the command goes on the bus quantised; the observer must use what the plant gets
-        self.last_torque = round(out.torque_Nm / self.torque_lsb) * self.torque_lsb
-        if out.abs_active:
-            status = _ABS_CONTROL
-        elif self.ctrl.finished:
-            status = _FINISHED
-        else:
-            status = _DRIVER_BRAKE
+        st, cmd, active, code, slip_hat, lambda_d = ck.control_cycle(
+            self.ctrl.c,
+            self.k * self._dt,
+            float(omega_hat),
+            float(v_hat),
+            float(theta_hat),
+            float(omega_ctrl),
+            float(v_ctrl),
+            float(theta_ctrl),
+            float(lambda_fixed),
+            not math.isnan(lambda_fixed),
+            bool(allow_abs and self._abs_strategy),
+            float(self.torque_lsb),
+        )
+        if st:
+            self._failed(st, cmd, 0.0, y)
+        self.last_torque = cmd
         self.k += 1
-        if not (
-            math.isfinite(v_hat) and math.isfinite(theta_hat) and math.isfinite(self.last_torque)
-        ):
-            raise ObserverDivergedError(f"non-finite estimate at ECU cycle {self.k}")
         return CycleOutput(
-            self.last_torque,
-            out.abs_active,
-            status,
+            cmd,
+            active,
+            _STATUS_OF[code],
             v_hat,
             theta_hat,
             sigma0_hat,
-            min(max(slip(omega_hat, v_hat, vp), 0.0), 1.0),
+            slip_hat,
             lambda_d,
             y is None,  # coasting: a first cycle without both values raises instead
             omega_hat,
             a_hat,
             z_hat,
         )
+
+    def _failed(self, status: int, cmd: float, u: float, y: object) -> None:
+        """Raise what a cycle's kernel status (not OK) means, as the plain-Python cycle did."""
+        if status == ck.ROUND_FAILS:
+            round(self.ctrl.torque / self.torque_lsb)  # the error round() gives (NaN, inf)
+        if status == ck.NOT_FINITE:
+            self.last_torque = cmd
+            self.k += 1
+            raise ObserverDivergedError(f"non-finite estimate at ECU cycle {self.k}")
+        self.ukf.raise_for(status, u, y)  # a filter status: ecu_step stopped before control
+        raise AssertionError(f"unknown cycle status {status}")  # pragma: no cover
 
     def _observe(self, y: tuple[float, float] | None) -> list[float]:
         """The observer's step: started from the first measurement, then predict + update.
@@ -207,27 +275,26 @@ class EcuCore:
         x = self.ukf.step(u, y).tolist()
         return x
 
-    def _target(self, inp: CycleInput, omega_hat: float, v_hat: float, theta_hat: float) -> None:
-        """The strategy's speed and slip target: sets ``v_ctrl``, ``omega_ctrl``, ``lambda_d``.
+    def _target(
+        self, inp: CycleInput, omega_hat: float, v_hat: float, theta_hat: float
+    ) -> tuple[float, float, float, float]:
+        """The strategy's control target: (speed, wheel speed, theta for lambda_d, fixed lambda_d).
 
         ukf: the estimates and ``lambda_d(theta_hat)``; oracle: the plant's truth; vref: the
-        classic production reference speed with a fixed slip target.
+        classic production reference speed with a fixed slip target (NaN: none, use the map).
         """
-        self.lambda_d = reference_slip(theta_hat, self.slip_map)
-        self.v_ctrl, self.omega_ctrl = v_hat, omega_hat
         if self.strategy == "oracle":
             if inp.true_v_x is None or inp.true_theta is None:
                 raise DataError("the oracle strategy needs the ABS_PlantTruth frame every cycle")
-            self.v_ctrl = inp.true_v_x
-            self.lambda_d = reference_slip(inp.true_theta, self.slip_map)
-        elif self.strategy == "vref":
+            return inp.true_v_x, omega_hat, inp.true_theta, math.nan
+        if self.strategy == "vref":
             # classic production reference speed: r*omega filtered, decay bounded by a_lim
             vp, dt = self.op.vehicle, self.op.dt_s
             a = dt / (self.cp.vref_filter_tau_s + dt)
             self.omega_filt += a * (self.last_omega - self.omega_filt)
             self.v_ref = max(vp.r_m * self.omega_filt, self.v_ref - self.cp.vref_a_lim_mps2 * dt)
-            self.v_ctrl, self.omega_ctrl = self.v_ref, self.omega_filt
-            self.lambda_d = self.cp.vref_lambda_d
+            return self.v_ref, self.omega_filt, theta_hat, self.cp.vref_lambda_d
+        return v_hat, omega_hat, theta_hat, math.nan
 
     def _followed_torque(self) -> float:
         """The torque the plant applied over the last cycle, from the followed command."""

@@ -24,9 +24,15 @@ import numpy as np
 from abs_bench import kernels
 from abs_bench.errors import ConfigError, DataError, ObserverDivergedError
 from abs_bench.kernels import N_MEAS, N_STATE
-from abs_bench.params import ObserverParams
+from abs_bench.params import ActuatorParams, ControllerParams, ObserverParams, VehicleParams
 
+from . import control_kernels
 from .ukf_kernels import (
+    AUX_COASTING,
+    AUX_DET,
+    AUX_K,
+    BAD_TORQUE,
+    BAD_Y,
     C_DT,
     C_HI,
     C_LO,
@@ -46,6 +52,7 @@ from .ukf_kernels import (
     UPDATE_PY_NOT_PD,
     W_AUX,
     W_ROWS,
+    ecu_step,
     refresh_stale_cache,
     ukf_predict,
     ukf_step,
@@ -108,6 +115,12 @@ def warm_up() -> float:
     ukf.step(0.0, (92.0, 0.0))
     ukf.predict(0.0)
     ukf.update((92.0, 0.0))
+    control_kernels.warm_up()
+    theta = np.array([0.5, 5.0])
+    c = control_kernels.pack_controller(
+        ControllerParams(), ActuatorParams(), VehicleParams(), theta, theta
+    )
+    ecu_step(*ukf.kernel_arrays, 0.0, True, 92.0, 0.0, c, 0.0, True, 1.0)
     return time.perf_counter() - t0
 
 
@@ -148,8 +161,6 @@ class ConstrainedUKF:
         self._sigmas_propagated = np.zeros((N_SIGMA, N_STATE))
         self._sigmas_redrawn = np.zeros((N_SIGMA, N_STATE))
         self._ws = np.zeros((W_ROWS, N_STATE))
-        self._coasting = False
-        self._k = 0
         self.reset(0.0, 0.0, 0.0)
 
     # ------------------------------------------------------------------ lifecycle
@@ -170,8 +181,8 @@ class ConstrainedUKF:
         f = p.init_factor
         self._x[:] = (f * omega_meas, f * v_x0_guess, f * a_meas, 0.0, p.theta0, p.sigma0_0_per_m)
         self._P[:] = self._P0
-        self._coasting = False
-        self._k = 0
+        self._ws[W_AUX, AUX_K] = 0.0  # the kernels count steps and mark coasting here
+        self._ws[W_AUX, AUX_COASTING] = 0.0
 
     def step(self, M_b: float, y: tuple[float, float] | np.ndarray | None) -> np.ndarray:
         """One 1 ms cycle: predict with ``M_b``, then update with ``y`` if a measurement came.
@@ -180,16 +191,14 @@ class ConstrainedUKF:
         own state array, not a copy: read it before the next step and do not write to it
         (``x`` gives a copy).
         """
-        if not math.isfinite(M_b):
-            raise DataError(f"ConstrainedUKF.predict: brake torque M_b = {M_b!r} is not finite")
         has_y = y is not None
         y0 = y1 = 0.0
         if y is not None:
             try:
-                y0, y1 = self._check_y(y)
-            except DataError:
-                self.predict(M_b)  # as predict-then-update: the filter stays at the prediction
-                raise
+                y0, y1 = y
+                y0, y1 = float(y0), float(y1)
+            except (TypeError, ValueError):
+                y0 = y1 = math.nan  # malformed: as non-finite, the kernel only predicts
         status = ukf_step(
             self._x,
             self._P,
@@ -204,13 +213,38 @@ class ConstrainedUKF:
             y1,
         )
         if status != OK:
-            if status >= UPDATE_NOT_PD:  # the prediction went through
-                self._coasting = True
-                self._k += 1
-            self._raise(status)
-        self._coasting = not has_y
-        self._k += 1
+            self.raise_for(status, M_b, y)
         return self._x
+
+    @property
+    def kernel_arrays(
+        self,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The arrays ``ukf_step`` takes, in its order, for a kernel that inlines it.
+
+        ``ecu_app.core`` runs the step and the control in one call (``ukf_kernels.ecu_step``)
+        on these and turns a non-OK status into an error with :meth:`raise_for`.
+        """
+        return (
+            self._x,
+            self._P,
+            self._sigmas_propagated,
+            self._sigmas_redrawn,
+            self._ws,
+            self._cfg,
+            self._vp,
+        )
+
+    def raise_for(self, status: int, M_b: float, y: object) -> None:
+        """Raise the error of a ``ukf_step`` status (not OK) for the inputs (M_b, y) it had."""
+        if status == BAD_TORQUE:
+            raise DataError(f"ConstrainedUKF.predict: brake torque M_b = {M_b!r} is not finite")
+        if status == BAD_Y:
+            raise DataError(
+                f"ConstrainedUKF.update: measurement y = {y!r} must be two finite values "
+                "[omega rad/s, v_x' m/s^2]"
+            )
+        self._raise(status)
 
     # ------------------------------------------------------------------ the two UKF stages
 
@@ -223,8 +257,6 @@ class ConstrainedUKF:
         )
         if status != OK:
             self._raise(status)
-        self._coasting = True
-        self._k += 1
 
     def update(self, y: tuple[float, float] | np.ndarray) -> None:
         """Measurement update, eqs. 43-51, on sigma points redrawn from the a-priori (x-, P-).
@@ -235,7 +267,6 @@ class ConstrainedUKF:
         status = ukf_update(self._x, self._P, self._sigmas_redrawn, self._ws, self._cfg, y0, y1)
         if status != OK:
             self._raise(status)
-        self._coasting = False
 
     # ------------------------------------------------------------------ helpers
 
@@ -254,7 +285,7 @@ class ConstrainedUKF:
         return y0, y1
 
     def _raise(self, status: int) -> None:
-        stage = f"UKF {_MESSAGES[status]} at step {self._k}"
+        stage = f"UKF {_MESSAGES[status]} at step {int(self._ws[W_AUX, AUX_K])}"
         if status in (PREDICT_NOT_PD, UPDATE_NOT_PD):
             raise ObserverDivergedError(
                 f"{stage}: covariance P is not positive definite (Cholesky failed)"
@@ -262,7 +293,7 @@ class ConstrainedUKF:
         if status == UPDATE_PY_NOT_PD:
             raise ObserverDivergedError(
                 f"{stage}: innovation covariance P_y is not positive definite "
-                f"(det = {float(self._ws[W_AUX, 0])!r})"
+                f"(det = {float(self._ws[W_AUX, AUX_DET])!r})"
             )
         raise ObserverDivergedError(f"{stage}: state or covariance became non-finite")
 
@@ -281,7 +312,7 @@ class ConstrainedUKF:
     @property
     def coasting(self) -> bool:
         """True if the last step had no measurement update (prediction only)."""
-        return self._coasting
+        return bool(self._ws[W_AUX, AUX_COASTING])
 
     @property
     def omega(self) -> float:

@@ -8,8 +8,9 @@ per-call overhead made the vectorised version cost ~80 µs per step for ~2 µs o
 
 The layout constants (``C_*``, ``W_*``, status codes) live here, beside the kernels that read
 them as compile-time globals: numba's cache is keyed on this file, so an edit of a constant
-recompiles the kernels. Edits of ``abs_bench/kernels.py`` (inlined f and g) are caught by
-:func:`refresh_stale_cache`.
+recompiles the kernels. Edits of ``abs_bench/kernels.py`` (inlined f and g) and of
+``ecu_app/control_kernels.py`` (the control law, inlined into :func:`ecu_step`, the ECU's fused
+cycle) are caught by :func:`refresh_stale_cache`.
 """
 
 from __future__ import annotations
@@ -24,6 +25,9 @@ from numba import njit
 
 from abs_bench import kernels
 from abs_bench.kernels import N_MEAS, N_STATE, observer_f_into, observer_g_into
+
+from . import control_kernels
+from .control_kernels import control_cycle
 
 log = logging.getLogger(__name__)
 
@@ -47,8 +51,11 @@ W_L = 0  # rows 0-5: lower Cholesky factor L of (N+beta)*P (U = L^T)
 W_P = N_STATE  # rows 6-11: the new covariance before it is accepted
 W_X = 2 * N_STATE  # row 12: the new state before it is accepted
 W_TMP = W_X + 1  # row 13: one sigma point while it is propagated
-W_AUX = W_TMP + 1  # row 14: diagnostics ([0] = det P_y of the last update)
+W_AUX = W_TMP + 1  # row 14: diagnostics and the step count, at AUX_*
 W_ROWS = W_AUX + 1
+AUX_DET = 0  # det P_y of the last update
+AUX_K = 1  # time updates since the reset
+AUX_COASTING = 2  # 1.0 if the last step had no measurement update
 
 # kernel status codes
 OK = 0
@@ -57,6 +64,8 @@ PREDICT_NON_FINITE = 2
 UPDATE_NOT_PD = 3
 UPDATE_PY_NOT_PD = 4
 UPDATE_NON_FINITE = 5
+BAD_TORQUE = 6  # ukf_step: M_b is not finite; nothing done
+BAD_Y = 7  # ukf_step: y is not finite; predicted only
 
 
 @njit(cache=True)
@@ -187,6 +196,8 @@ def ukf_predict(
     if not _all_finite(xn, Pn):
         return PREDICT_NON_FINITE
     _accept(x, P, ws)
+    ws[W_AUX, AUX_K] += 1.0
+    ws[W_AUX, AUX_COASTING] = 1.0
     return OK
 
 
@@ -246,7 +257,7 @@ def ukf_update(
             Pn[a, 0] += dx * d0
             Pn[a, 1] += dx * d1
     det = p00 * p11 - p01 * p01
-    ws[W_AUX, 0] = det
+    ws[W_AUX, AUX_DET] = det
     if not det > 0.0:
         return UPDATE_PY_NOT_PD
     i00 = p11 / det
@@ -277,6 +288,7 @@ def ukf_update(
     if not _all_finite(xn, Pn):
         return UPDATE_NON_FINITE
     _accept(x, P, ws)
+    ws[W_AUX, AUX_COASTING] = 0.0
     return OK
 
 
@@ -294,33 +306,83 @@ def ukf_step(
     y0: float,
     y1: float,
 ) -> int:
-    """Predict, then update if a measurement came: one call per 1 ms cycle."""
+    """Predict, then update if a measurement came: one call per 1 ms cycle.
+
+    A non-finite M_b does nothing (``BAD_TORQUE``); a non-finite y leaves the filter at the
+    prediction (``BAD_Y``), as predict-then-update would.
+    """
+    if not math.isfinite(M_b):
+        return BAD_TORQUE
     status = ukf_predict(x, P, chi_f, ws, cfg, vp, M_b)
     if status != OK or not has_y:
         return status
+    if not (math.isfinite(y0) and math.isfinite(y1)):
+        return BAD_Y
     return ukf_update(x, P, chi, ws, cfg, y0, y1)
 
 
-_INLINES_KERNELS = (ukf_predict, ukf_update, ukf_step)
-"""The kernels here that inline ``abs_bench.kernels`` (f and g) into their machine code."""
+@njit(cache=True)
+def ecu_step(
+    x: np.ndarray,
+    P: np.ndarray,
+    chi_f: np.ndarray,
+    chi: np.ndarray,
+    ws: np.ndarray,
+    cfg: np.ndarray,
+    vp: np.ndarray,
+    M_b: float,
+    has_y: bool,
+    y0: float,
+    y1: float,
+    c: np.ndarray,
+    t_s: float,
+    allow_abs: bool,
+    lsb: float,
+) -> tuple[int, float, bool, int, float, float, float, float, float, float, float, float]:
+    """One ECU cycle of the ukf strategy in one call: :func:`ukf_step`, then the control.
+
+    ``control_cycle`` (ecu_app.control_kernels) on the new estimate, with controller array c.
+    Returns its (status, command, abs_active, brake status, slip, lambda_d) and the estimate
+    [omega, v_x, v_x', z, theta, sigma0]; a filter status stops before the control.
+    """
+    status = ukf_step(x, P, chi_f, chi, ws, cfg, vp, M_b, has_y, y0, y1)
+    if status != OK:
+        return status, 0.0, False, 0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
+    omega = x[0]
+    v_x = x[1]
+    theta = x[4]
+    st, cmd, active, code, slip_hat, lambda_d = control_cycle(
+        c, t_s, omega, v_x, theta, omega, v_x, theta, 0.0, False, allow_abs, lsb
+    )
+    return st, cmd, active, code, slip_hat, lambda_d, omega, v_x, x[2], x[3], theta, x[5]
+
+
+_INLINES_KERNELS = (ukf_predict, ukf_update, ukf_step, ecu_step)
+"""The kernels here that inline another file's kernels (f, g, the control law), callees first."""
+_INLINED_SOURCES = (kernels, control_kernels)
+"""The modules whose kernels are inlined here: ``abs_bench.kernels``, the control law."""
 _STAMP_NAME = "ecu_app.ukf.kernels-sha256"
 _cache_checked = False
 
 
 def refresh_stale_cache(force: bool = False) -> bool:
-    """Drop the cached machine code of the filter if ``abs_bench/kernels.py`` has changed.
+    """Drop the cached machine code here if an inlined file (``_INLINED_SOURCES``) changed.
 
     numba's cache checks only the timestamp of the caller's own source file (numba issue
-    #1833): after an edit of f in ``abs_bench/kernels.py`` the cached ``ukf_step`` would still
-    run the old f, inlined. So a hash of that file is kept next to the cache; when it differs,
-    the kernels that inline it are recompiled. Runs once per process (at the first filter);
+    #1833): after an edit of f in ``abs_bench/kernels.py`` (or of the control law in
+    ``ecu_app/control_kernels.py``) the cached ``ukf_step`` (``ecu_step``) would still run the
+    old code, inlined. So a hash of those files is kept next to the cache; when it differs,
+    the kernels that inline them are recompiled. Runs once per process (at the first filter);
     returns True if it recompiled.
     """
     global _cache_checked
     if _cache_checked and not force:
         return False
     _cache_checked = True
-    stamp = hashlib.sha256(Path(str(kernels.__file__)).read_bytes()).hexdigest()
+    h = hashlib.sha256()
+    for m in _INLINED_SOURCES:
+        h.update(Path(str(m.__file__)).read_bytes())
+    stamp = h.hexdigest()
     cache_dir = ukf_step.stats.cache_path
     if cache_dir is None:  # no cache, nothing stale
         return False
@@ -331,7 +393,7 @@ def refresh_stale_cache(force: bool = False) -> bool:
         old = ""
     if old == stamp:
         return False
-    for d in _INLINES_KERNELS:  # callees first: ukf_step inlines the other two
+    for d in _INLINES_KERNELS:  # callees first: each inlines the ones before it
         d.recompile()
     try:
         path.write_text(stamp + "\n")

@@ -195,7 +195,8 @@ ENTRY_POINTS = {
         "observer_g",
         "observer_g_into",
     ),
-    "ecu_app.ukf_kernels": ("ukf_step", "ukf_predict", "ukf_update"),
+    "ecu_app.ukf_kernels": ("ukf_step", "ukf_predict", "ukf_update", "ecu_step"),
+    "ecu_app.control_kernels": ("control_step", "control_cycle", "reference_slip"),
 }
 
 

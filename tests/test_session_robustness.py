@@ -18,6 +18,7 @@ from abs_bench.codec import Codec
 from abs_bench.errors import ObserverDivergedError
 from abs_bench.protocol import STRATEGIES, BenchState, BrakeStatus, EcuStatusState
 from abs_bench.scenario import BUILTIN
+from ecu_app import core as core_mod
 from ecu_app.failsafe import rolling_omega
 from ecu_app.session import STALE_RUN_S, EcuSession
 from plant_emulator.session import CONFLICT_EVIDENCE, BusConflictError, PlantSession
@@ -118,7 +119,8 @@ def test_a_diverging_observer_gives_error_then_reinitialises(
     ecu = started()
     assert run_cycles(ecu, range(0, 10), omega=80.0) == [BrakeStatus.DRIVER_BRAKE] * 10
     torque_before = ecu.core.last_torque
-    real_step, real_reset = ecu.core.ukf.step, ecu.core.ukf.reset
+    # the ukf strategy steps the observer inside the fused kernel core_mod.ecu_step
+    real_step, real_reset = core_mod.ecu_step, ecu.core.ukf.reset
     calls = {"step": 0, "reset": 0}
 
     def step_fails_once(*a: Any) -> Any:
@@ -131,7 +133,7 @@ def test_a_diverging_observer_gives_error_then_reinitialises(
         calls["reset"] += 1
         real_reset(*a)
 
-    monkeypatch.setattr(ecu.core.ukf, "step", step_fails_once)
+    monkeypatch.setattr(core_mod, "ecu_step", step_fails_once)
     monkeypatch.setattr(ecu.core.ukf, "reset", counted_reset)
     (cmd,) = commands(feed(ecu, sensors(10, 80.0)))
     assert cmd["BrakeCmd_Status"] == BrakeStatus.ERROR
