@@ -107,7 +107,7 @@ class EcuCore:
         self.torque_source = source
 
     @property
-    def ukf(self) -> Any:
+    def ukf(self) -> ConstrainedUKF:
         """The observer: our ConstrainedUKF, or one with its ``reset``/``update``/``step``/``x``.
 
         With ours and the ukf strategy, a cycle is one kernel call (``ukf_kernels.ecu_step``);
@@ -116,7 +116,7 @@ class EcuCore:
         return self._ukf
 
     @ukf.setter
-    def ukf(self, observer: Any) -> None:
+    def ukf(self, observer: ConstrainedUKF) -> None:
         self._ukf = observer
         self._fused: tuple[Any, ...] | None = None
         if type(observer) is ConstrainedUKF and self.strategy == "ukf":
