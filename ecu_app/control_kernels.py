@@ -3,7 +3,8 @@
 The control law, the reference slip ``lambda_d(theta)`` and the command's quantisation run
 in the same numba call as the UKF step (``ecu_app.ukf_kernels.ecu_step``): as Python they
 cost ~2 µs a cycle for ~50 ns of arithmetic. ``ecu_app.controller.SlipController`` is the
-stateful shell around them; these are the only implementation of the law.
+stateful shell around them; these are the only implementation of the law. ``ecu_step`` inlines
+them from another file, so an edit here is caught by ``ukf_kernels.refresh_stale_cache``.
 
 One float64 array per controller (layout ``S_*``, ``K_*``, ``C_MAP``) holds its state, its
 constants and the slip map, because the dispatcher charges ~70 ns per array argument.
