@@ -29,7 +29,7 @@ _STATUS = {
     ck.ABS_CONTROL: BrakeStatus.ABS_CONTROL,
     ck.FINISHED: BrakeStatus.FINISHED,
 }
-_STATUS_OF = tuple(_STATUS[i] for i in range(len(_STATUS)))
+_STATUS_OF = tuple(_STATUS[i] for i in range(len(_STATUS)))  # indexed by the code
 
 
 class CycleInput(NamedTuple):
@@ -84,7 +84,7 @@ class EcuCore:
         self.cp = controller or ControllerParams(dt_s=self.op.dt_s)
         self.ctrl = SlipController(self.cp, self.op.actuator, self.op.vehicle)
         self.ukf = ConstrainedUKF(self.op, quantisation_var=quantisation_var)
-        self.torque_lsb = torque_lsb
+        self.torque_lsb = float(torque_lsb)  # a float: the kernel is compiled for one
         self.slip_map = self.ctrl.slip_map  # lambda_d(theta), shared by ECUs with these params
         self._dt = self.op.dt_s
         self.torque_source: TorqueSource | None = None
