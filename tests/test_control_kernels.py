@@ -49,6 +49,17 @@ def test_driver_ramp_is_the_model_demand_within_the_rate_window() -> None:
     assert c.torque == torque and c.integral == 0.0
 
 
+@settings(max_examples=300, deadline=None)
+@given(t=st.floats(-1.0, 100.0), prev=st.floats(0.0, AP.M_b_max_Nm))
+def test_the_driver_pass_through_is_the_model_demand_for_any_time(t: float, prev: float) -> None:
+    """The kernel's inline driver demand is abs_bench.model.driver_demand, to the bit."""
+    c = make()
+    c.torque = prev
+    out = c.step(t, 50.0, 10.0, 0.1, allow_abs=False)
+    lo, hi = max(0.0, prev - DEC), min(AP.M_b_max_Nm, prev + INC)
+    assert out.torque_Nm == min(max(driver_demand(t + DT, AP), lo), hi)
+
+
 def test_activation_is_bumpless_and_the_first_output_is_hand_computed() -> None:
     c = make()
     c.torque = 2000.0
