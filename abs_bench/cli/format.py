@@ -316,4 +316,10 @@ def _format_onto_bus(r: dict[str, Any]) -> list[str]:
         f"({', '.join(f'{k} {v}' for k, v in r['answers_by_message'].items()) or 'none'});"
         f" own/plant-side frames heard and not recorded {r['plant_side_frames_heard']}",
     ]
+    if "pace" in r:  # not in reports written before --pace
+        lines.insert(
+            1,
+            f"  pace {r['pace']}: {r['pace_note']}; {r['schedule_s']:.3f} s of sending for "
+            f"{r['recorded_s']:.3f} s recorded",
+        )
     return lines

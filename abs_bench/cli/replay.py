@@ -22,6 +22,8 @@ from ..errors import ConfigError
 from ..protocol import STRATEGIES
 from ..replay import (
     EXIT_CODES,
+    PACES,
+    RECORDED,
     BusTarget,
     ReplayOutput,
     ReplayResult,
@@ -167,6 +169,13 @@ def _add_onto_bus_args(p: argparse.ArgumentParser) -> None:
         default=60.0,
         help="shorten gaps longer than this many seconds (default 60)",
     )
+    g.add_argument(
+        "--pace",
+        choices=PACES,
+        help="recorded (the default): the trace's timestamps; cycle: plant cycle k of a run "
+        "goes out k DBC cycle times (ABS_WheelSpeed's) after the run's first, for lockstep "
+        "recordings, which run faster than real time; handshake frames keep their recorded gaps",
+    )
 
 
 def _default_out(trace: Path) -> Path:
@@ -214,6 +223,8 @@ def _check_args(a: argparse.Namespace) -> None:
         raise ConfigError("--follow-recorded-torque drives an ECU in process; not with --onto-bus")
     if a.map and not a.onto_bus:
         raise ConfigError("--map needs --onto-bus")
+    if a.pace is not None and not a.onto_bus:
+        raise ConfigError("--pace times the frames sent onto a bus; it needs --onto-bus")
 
 
 def cmd_replay(a: argparse.Namespace) -> int:
@@ -309,6 +320,7 @@ def _cmd_onto_bus(
             output.partial,
             linger_s=a.linger,
             skip_s=a.skip,
+            pace=a.pace or RECORDED,
             tolerance=tol,
             codec=codec,
             rows=output.row,

@@ -5,6 +5,7 @@
 - :mod:`.regression`: :func:`replay`, the trace's plant side into a :class:`Session`
 - :mod:`.notes`: the report's sensor side, run boundaries and notes
 - :mod:`.stimulate`: :func:`play_onto_bus`, the trace's plant side onto a bus, answers recorded
+- :mod:`.pace`: when each frame goes onto the bus (:func:`schedule`: recorded, or per cycle)
 - :mod:`.output`: report.json, report.txt and the CSVs, written as the replay goes
 - :mod:`.plots`: recorded against replayed torque and estimates (``--plots``)
 
@@ -26,6 +27,7 @@ from .compare import (
 )
 from .keying import COMPARED, CycleTracker, EcuFrame, FrameStream, RunInfo
 from .output import ReplayOutput, check_out
+from .pace import CYCLE, PACES, RECORDED, schedule
 from .regression import (
     RecordedTorque,
     ReplayResult,
@@ -45,12 +47,15 @@ EXIT_NOT_COMPARABLE = EXIT_CODES[NOT_COMPARABLE]
 __all__ = [
     "COMPARED",
     "CRC_NOTE",
+    "CYCLE",
     "DIFFERENT",
     "EXIT_CODES",
     "EXIT_DIVERGED",
     "EXIT_NOT_COMPARABLE",
     "IDENTICAL",
     "NOT_COMPARABLE",
+    "PACES",
+    "RECORDED",
     "WITHIN_TOLERANCE",
     "BusTarget",
     "CycleTracker",
@@ -69,5 +74,6 @@ __all__ = [
     "parse_map",
     "play_onto_bus",
     "replay",
+    "schedule",
     "trace_interfaces",
 ]

@@ -8,7 +8,7 @@ replay (or a bus's answers) can be compared frame by frame.
 from __future__ import annotations
 
 from collections import Counter
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -319,4 +319,19 @@ def positions(frames: list[can.Message], codec: Codec) -> list[Position]:
     for m in frames:
         t.feed(m)
         out.append(t.position())
+    return out
+
+
+def cycles(frames: Sequence[can.Message], codec: Codec) -> list[tuple[int, int] | None]:
+    """(run index, sensor cycle counted from the run's first) each of ``frames`` belongs to.
+
+    The cycle is ``CycleTracker``'s after the frame, as in ``positions``: a frame belongs to
+    the newest cycle. None before a run's first valid sensor frame and once the run has ended.
+    """
+    t = CycleTracker(codec)
+    out: list[tuple[int, int] | None] = []
+    for m in frames:
+        t.feed(m)
+        c = t.cycle
+        out.append(None if c is None or t.runs[-1].ended else (t.run, c))
     return out

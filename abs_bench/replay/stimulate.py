@@ -13,7 +13,7 @@ from collections import Counter
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, cast
 
 import can
 
@@ -23,6 +23,7 @@ from ..errors import BusError, ConfigError, FrameDecodeError
 from ..trace import TraceReader, TraceRecorder
 from .compare import ReplayResult, RowSink, StreamingCompare, Tolerance
 from .keying import COMPARED, CycleTracker, FrameStream, Position, positions, sides
+from .pace import CYCLE, RECORDED, schedule
 
 if TYPE_CHECKING:
     from ..timing import LatencyStats
@@ -181,36 +182,41 @@ def _plan(
     return p
 
 
-def _send_all(p: _Plan, sink: _AnswerSink, skip_s: float, linger_s: float) -> LatencyStats:
-    """Send the plan with MessageSync; the timing error of every send."""
+class _Due:
+    """All MessageSync reads of a message: its timestamp, here the frame's scheduled offset."""
+
+    __slots__ = ("timestamp",)
+
+    def __init__(self, t: float) -> None:
+        self.timestamp = t
+
+
+def _send_all(p: _Plan, sink: _AnswerSink, offsets: list[float], linger_s: float) -> LatencyStats:
+    """Send the plan with MessageSync at ``offsets``; the timing error of every send.
+
+    The offsets already have long gaps cut (``pace.shorten_gaps``), so MessageSync runs with
+    ``skip=0`` and the instant it aims at is its start plus the offset.
+    """
     from ..timing import LatencyStats  # numpy: not at import, `abs-bench --help` stays quick
 
     plan = p.frames
     errors = LatencyStats()
-    intended: list[float] = []
+    t_start = 0.0
 
-    def frames() -> Iterator[can.Message]:
-        """The frames to send; notes the instant MessageSync aims at for each (its own rule)."""
+    def due() -> Iterator[can.Message]:
+        nonlocal t_start
         t_start = time.perf_counter()  # MessageSync took its start just before asking
-        t_skipped = 0.0
-        ts0 = float(plan[0][0].timestamp) if plan else 0.0
-        for msg, *_ in plan:
-            t_wake = t_start + (float(msg.timestamp) - t_skipped - ts0)
-            sleep = t_wake - time.perf_counter()
-            if skip_s and sleep > skip_s:
-                t_skipped += sleep - skip_s
-                t_wake = t_start + (float(msg.timestamp) - t_skipped - ts0)
-            intended.append(t_wake)
-            yield msg
+        for t in offsets:
+            yield cast(can.Message, _Due(t))
 
-    for i, _ in enumerate(can.MessageSync(frames(), timestamps=True, skip=skip_s)):
+    for i, _ in enumerate(can.MessageSync(due(), timestamps=True, skip=0)):
         _, frame, target, where = plan[i]
         sink.sent = i + 1  # before the send: an answer to it may come at once
         try:
             target.bus.send(frame)
         except (can.CanError, OSError) as e:
             raise BusError(f"send failed on {target.description} at {where}: {e}") from e
-        errors.add(time.perf_counter() - intended[i])
+        errors.add(time.perf_counter() - (t_start + offsets[i]))
     time.sleep(linger_s)  # answers to the last frames are still on their way
     return errors
 
@@ -222,18 +228,21 @@ def play_onto_bus(
     *,
     linger_s: float = 0.5,
     skip_s: float = 60.0,
+    pace: str = RECORDED,
     tolerance: Tolerance | None = None,
     codec: Codec | None = None,
     rows: RowSink | None = None,
 ) -> ReplayResult:
-    """Send the trace's plant-side frames with their recorded timing and record the answers.
+    """Send the trace's plant-side frames at ``pace`` and record the answers.
 
     ``targets`` maps a trace interface name to a bus, or ``None`` to the one bus that takes
-    every frame. The timing error is the time ``bus.send`` returned minus the time
-    ``MessageSync`` aimed at (its start plus the frame's recorded offset). The trace is read,
-    decoded and keyed before the first frame goes out, so the send loop does nothing else (the
-    whole trace is held in memory). The answers go to ``out/answers.log``; the compared frames
-    to ``rows(recorded, answered)``.
+    every frame. ``pace`` is ``recorded`` (the trace's timestamps) or ``cycle`` (one plant cycle
+    per DBC cycle time, for lockstep recordings; see ``pace``); either way gaps longer than
+    ``skip_s`` are cut to it. The timing error is the time ``bus.send`` returned minus the time
+    ``MessageSync`` aimed at (its start plus the frame's scheduled offset). The trace is read,
+    decoded, keyed and scheduled before the first frame goes out, so the send loop does nothing
+    else (the whole trace is held in memory). The answers go to ``out/answers.log``; the
+    compared frames to ``rows(recorded, answered)``.
     """
     codec = codec or Codec()
     dt = codec.spec(dbc.WHEEL_SPEED).cycle_s
@@ -241,14 +250,14 @@ def play_onto_bus(
     plant_ids = {i for i, s in sides(codec).items() if s == "Plant"}
     p = _plan(trace, targets, codec, cmp)
     cmp.run_ids = [r.run_id for r in p.tracker.runs]
+    sent = [m for m, *_ in p.frames]
+    offsets = schedule(sent, pace, skip_s, codec)
     out.mkdir(parents=True, exist_ok=True)
     # where the sent plant traffic stood after each frame, for keying the answers
-    sink = _AnswerSink(
-        out / "answers.log", codec, positions([m for m, *_ in p.frames], codec), plant_ids, cmp
-    )
+    sink = _AnswerSink(out / "answers.log", codec, positions(sent, codec), plant_ids, cmp)
     sink.start(list({id(t): t for t in targets.values()}.values()))
     try:
-        errors = _send_all(p, sink, skip_s, linger_s)
+        errors = _send_all(p, sink, offsets, linger_s)
     finally:
         sink.stop()
     p.counts["sent"] = len(p.frames)
@@ -257,6 +266,7 @@ def play_onto_bus(
     if sink.errors:
         raise BusError("; ".join(sink.errors))
     report = _report(trace, targets, out, p, sink, errors)
+    report.update(_pace_report(pace, dt, skip_s, sent, offsets))
     cmp.finish()
     answered = sum(sink.stream.counts.values())
     report["comparison"] = cmp.result(
@@ -290,8 +300,8 @@ def _report(
         "non_plant_frames": p.counts["non_plant"],
         "timing_error_us": summ,
         "timing_note": "actual = when bus.send returned; intended = MessageSync's start + the "
-        "frame's recorded offset. MessageSync does not sleep below 0.1 ms, so "
-        "frames can leave up to 0.1 ms early.",
+        "frame's offset in the schedule (see pace). MessageSync does not sleep below 0.1 ms, "
+        "so frames can leave up to 0.1 ms early.",
         "answers_received": sink.received,
         "answers_by_message": dict(sink.by_message),
         "plant_side_frames_heard": sink.plant_heard,
@@ -299,4 +309,23 @@ def _report(
         "notes": [],
         "run_ids": [r.run_id for r in p.tracker.runs],
         "comparison": None,
+    }
+
+
+def _pace_report(
+    pace: str, cycle_s: float, skip_s: float, sent: list[can.Message], offsets: list[float]
+) -> dict[str, Any]:
+    """How the frames were timed: the pace, and the schedule's length against the trace's."""
+    recorded = float(sent[-1].timestamp) - float(sent[0].timestamp) if sent else 0.0
+    return {
+        "pace": pace,
+        "pace_note": (
+            f"plant cycle k of a run at its first cycle + k x {cycle_s * 1e3:g} ms (the DBC cycle "
+            "time of ABS_WheelSpeed); other frames at their recorded gaps"
+            if pace == CYCLE
+            else "the trace's timestamps"
+        )
+        + f"; gaps over {skip_s:g} s cut to it",
+        "schedule_s": offsets[-1] if offsets else 0.0,
+        "recorded_s": recorded,
     }
