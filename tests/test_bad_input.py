@@ -80,6 +80,8 @@ CASES = [
     _c("report-seed-neg", "report", "--seed", "-1", names="--seed", code=USAGE),
     _c("replay-linger-neg", "replay", str(TRACE), "--linger", "-1", names="--linger", code=2),
     _c("replay-tf-nan", "replay", str(TRACE), "--timeout-factor", "nan", names="--timeout"),
+    _c("replay-pace", "replay", str(TRACE), "--onto-bus", "--pace", "fast", names="--pace", code=2),
+    _c("replay-pace-no-bus", "replay", str(TRACE), "--pace", "cycle", names="--pace"),
     # bus options: unknown keys, empty keys, ports, hop limits
     _c("sil-bus-unknown", "sil", "--bus-option", "frobnicate=1", names="frobnicate"),
     _c("sil-bus-empty-key", "sil", "--bus-option", "=5", names="--bus-option"),

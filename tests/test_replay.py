@@ -30,9 +30,10 @@ from abs_bench.bus import UDP_DEFAULT_GROUP
 from abs_bench.cli.format import format_report
 from abs_bench.cli.replay import ecu_session_factory
 from abs_bench.codec import Codec
-from abs_bench.errors import FrameDecodeError
+from abs_bench.errors import ConfigError, FrameDecodeError
 from abs_bench.params import ControllerParams
 from abs_bench.protocol import BrakeStatus
+from abs_bench.replay.keying import cycles, sides
 
 FILES = Path(__file__).resolve().parent / "files"
 FIXTURE = FILES / "high_mu_lockstep_candump.log"
@@ -60,6 +61,16 @@ def run(tmp_path_factory: pytest.TempPathFactory) -> Path:
     port = random.randrange(50000, 60000, 2)  # conftest's udp_port range, for a module fixture
     summary = sil(out, port, "--scenario", "high_mu", "--duration", "0.6", "--wait", "sleep")
     assert summary["cycles"] > 500
+    return out
+
+
+@pytest.fixture(scope="module")
+def fast_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A short lockstep run at lockstep's own (spinning) pace, several times real time."""
+    out = tmp_path_factory.mktemp("replay") / "fast"
+    port = random.randrange(50000, 60000, 2)
+    summary = sil(out, port, "--scenario", "high_mu", "--duration", "0.3")
+    assert summary["cycles"] > 250
     return out
 
 
@@ -470,6 +481,7 @@ def test_other_bad_inputs_are_one_line_errors(tmp_path: Path) -> None:
     (tmp_path / "empty.log").write_text("")
     assert "no CAN frames" in replay(str(tmp_path / "empty.log"))
     assert "--onto-bus" in replay(str(FIXTURE), "--map", "vcan0=can0")
+    assert "--pace" in replay(str(FIXTURE), "--pace", "cycle")
     assert not (tmp_path / "rp").exists()
 
 
@@ -545,6 +557,7 @@ def test_onto_bus_reproduces_the_frames_in_order(run: Path, tmp_path: Path, udp_
     assert all(isinstance(t[k], float) for k in ("p50_us", "p99_us", "max_us"))
     assert t["p50_us"] <= t["p99_us"] <= t["max_us"]
     assert "send timing error (actual - intended, us)" in proc.stdout
+    assert r["pace"] == "recorded" and "pace recorded: the trace's timestamps" in proc.stdout
     assert (tmp_path / "rp" / "answers.log").exists()
     assert r["comparison"]["verdict"] == rp.NOT_COMPARABLE
 
@@ -591,9 +604,8 @@ def test_onto_bus_maps_interfaces_like_canplayer(run: Path, tmp_path: Path, udp_
     assert "no interface 'can0'" in err and "vcan0, vcan1" in err
 
 
-@pytest.mark.slow
 def _onto_bus_once(
-    run: Path, out: Path, log: Path, udp_port: int
+    trace: Path, out: Path, log: Path, udp_port: int, *args: str
 ) -> subprocess.CompletedProcess[str]:
     with open(log, "w") as f:
         ecu = subprocess.Popen(
@@ -607,7 +619,7 @@ def _onto_bus_once(
             assert ecu.poll() is None and time.monotonic() < t_end, log.read_text()
             time.sleep(0.05)
         proc = run_cli(
-            "replay", str(run / "trace.log"), "--onto-bus", "--out", str(out), *_bus(udp_port)
+            "replay", str(trace), "--onto-bus", "--out", str(out), *args, *_bus(udp_port)
         )
         assert ecu.wait(timeout=30) == 0, log.read_text()
     finally:
@@ -617,10 +629,10 @@ def _onto_bus_once(
     return proc
 
 
-def test_onto_bus_drives_a_live_ecu_to_the_recorded_answers(
-    run: Path, tmp_path: Path, udp_port: int
-) -> None:
-    """Recorded plant traffic on a bus, a real ECU process answering: bit-exact in lockstep.
+def _onto_a_live_ecu(
+    trace: Path, tmp_path: Path, udp_port: int, *args: str
+) -> tuple[subprocess.CompletedProcess[str], Path]:
+    """The trace onto a bus with a real ECU process answering; once more if the host stalled.
 
     Bit-exact needs every frame delivered: udp_multicast drops datagrams when a process stalls
     long enough for its receive buffer to overflow (on a loaded host the replay's own send
@@ -630,14 +642,111 @@ def test_onto_bus_drives_a_live_ecu_to_the_recorded_answers(
     for attempt in range(2):
         out = tmp_path / f"rp{attempt}"
         port = udp_port + 1 if attempt else udp_port
-        proc = _onto_bus_once(run, out, tmp_path / f"ecu{attempt}.log", port)
+        proc = _onto_bus_once(trace, out, tmp_path / f"ecu{attempt}.log", port, *args)
         r = _report(out) if (out / "report.json").exists() else {}
         stalled = (r.get("timing_error_us") or {}).get("p99_us") or 0.0
         if proc.returncode == 0 or stalled < 5000.0 or attempt == 1:
             break
         print(f"onto-bus attempt {attempt}: the host stalled (send p99 {stalled:.0f} us); again")
     assert proc.returncode == 0, proc.stdout + proc.stderr
+    return proc, out
+
+
+@pytest.mark.slow
+def test_onto_bus_drives_a_live_ecu_to_the_recorded_answers(
+    run: Path, tmp_path: Path, udp_port: int
+) -> None:
+    """Recorded plant traffic on a bus, a real ECU process answering: bit-exact in lockstep."""
+    _, out = _onto_a_live_ecu(run / "trace.log", tmp_path, udp_port)
+    r = _report(out)
     _assert_identical(r["comparison"], _cycles(run))
     assert r["answers_by_message"][dbc.BRAKE_CMD] == _cycles(run)
     answers = list(can.LogReader(str(out / "answers.log")))
     assert len(answers) == r["answers_received"]
+
+
+# ---------------------------------------------------------------------------- --pace
+def _plant_messages(msgs: list[can.Message]) -> list[can.Message]:
+    """The frames ``--onto-bus`` sends, in order: the DBC's Plant-side ones."""
+    side = sides(Codec())
+    return [m for m in msgs if side.get(m.arbitration_id) == "Plant" and not m.is_error_frame]
+
+
+def _shifted(msgs: list[can.Message], by: float) -> list[can.Message]:
+    return [
+        can.Message(
+            timestamp=float(m.timestamp) + by,
+            arbitration_id=m.arbitration_id,
+            is_extended_id=m.is_extended_id,
+            data=m.data,
+        )
+        for m in msgs
+    ]
+
+
+def test_pace_cycle_aims_cycle_k_at_k_cycle_times(fast_run: Path) -> None:
+    """The schedule itself (no bus, no clock): each run's cycle k at its first cycle + k × dt.
+
+    Two copies of a fast lockstep recording, 5 s apart, with one cycle's sensor frames lost in
+    the first: cycles keep their slots, handshake frames their recorded gaps, and --skip cuts
+    the pause between the runs and any handshake gap longer than it.
+    """
+    codec = Codec()
+    dt = codec.spec(dbc.WHEEL_SPEED).cycle_s
+    whole = _plant_messages(list(can.LogReader(str(fast_run / "trace.log"))))
+    lost = {i for i, k in enumerate(cycles(whole, codec)) if k == (0, 10)}
+    span = float(whole[-1].timestamp) - float(whole[0].timestamp)
+    frames = [m for i, m in enumerate(whole) if i not in lost] + _shifted(whole, span + 5.0)
+    keys = cycles(frames, codec)
+    ts = [float(m.timestamp) for m in frames]
+    n_cycles = 1 + max(k[1] for k in keys if k is not None)
+    # the recording is fast: its cycles are well under dt apart
+    first = {k: ts[i] for i, k in reversed(list(enumerate(keys))) if k is not None}
+    assert first[(0, n_cycles - 1)] - first[(0, 0)] < 0.5 * (n_cycles - 1) * dt
+
+    at = rp.schedule(frames, "cycle", 60.0, codec)
+    assert at[0] == 0.0 and at == sorted(at)  # recorded order kept, the first frame at once
+    assert {k[0] for k in keys if k is not None} == {0, 1}
+    assert (0, 10) not in keys and (0, 11) in keys and (1, 10) in keys
+    for run_i in (0, 1):
+        i0 = keys.index((run_i, 0))
+        # a run's first cycle keeps its recorded gap to the handshake frame before it
+        assert at[i0] - at[i0 - 1] == pytest.approx(ts[i0] - ts[i0 - 1], abs=1e-9)
+        for i, k in enumerate(keys):
+            if k is not None and k[0] == run_i:
+                assert at[i] == pytest.approx(at[i0] + k[1] * dt, abs=1e-9), (i, k)
+    for i, k in enumerate(keys):
+        if k is None and i > 0:  # handshake, run end and the pause: recorded gaps
+            assert at[i] - at[i - 1] == pytest.approx(max(ts[i] - ts[i - 1], 0.0), abs=1e-9)
+    end0 = max(i for i, k in enumerate(keys) if k is not None and k[0] == 0)
+    assert at[end0 + 1] - at[end0] == pytest.approx(ts[end0 + 1] - ts[end0], abs=1e-9)
+
+    # --skip 0.05: every gap longer (the 5 s pause, handshake gaps) becomes 50 ms, cycles stay
+    cut = rp.schedule(frames, "cycle", 0.05, codec)
+    gaps = [(b - a, d - c) for a, b, c, d in zip(at, at[1:], cut, cut[1:], strict=False)]
+    assert all(g_cut == pytest.approx(min(g, 0.05), abs=1e-9) for g, g_cut in gaps)
+    assert max(g for g, _ in gaps) == pytest.approx(5.0, abs=0.2)
+
+    # the recorded pace is the trace's own offsets
+    rec = rp.schedule(frames, "recorded", 60.0, codec)
+    assert rec == pytest.approx([t - ts[0] for t in ts], abs=1e-9)
+    with pytest.raises(ConfigError, match="pace"):
+        rp.schedule(frames, "fast", 60.0, codec)
+
+
+@pytest.mark.slow
+def test_pace_cycle_drives_a_live_ecu_from_a_fast_lockstep_recording(
+    fast_run: Path, tmp_path: Path, udp_port: int
+) -> None:
+    """A spinning lockstep recording, sent one plant cycle per ms: the recorded answers."""
+    proc, out = _onto_a_live_ecu(fast_run / "trace.log", tmp_path, udp_port, "--pace", "cycle")
+    r = _report(out)
+    n = _cycles(fast_run)
+    _assert_identical(r["comparison"], n)
+    assert r["answers_by_message"][dbc.BRAKE_CMD] == n
+    assert r["pace"] == "cycle" and "pace cycle: plant cycle k" in proc.stdout
+    dt = Codec().spec(dbc.WHEEL_SPEED).cycle_s
+    stretch = r["schedule_s"] - r["recorded_s"]  # the run's n cycles now take (n - 1) × dt
+    assert stretch > 0.5 * (n - 1) * dt
+    # the timing error is against the re-timed instants, not the recorded ones
+    assert r["timing_error_us"]["p50_us"] < 0.25 * stretch * 1e6
