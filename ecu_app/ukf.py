@@ -199,19 +199,7 @@ class ConstrainedUKF:
                 y0, y1 = float(y0), float(y1)
             except (TypeError, ValueError):
                 y0 = y1 = math.nan  # malformed: as non-finite, the kernel only predicts
-        status = ukf_step(
-            self._x,
-            self._P,
-            self._sigmas_propagated,
-            self._sigmas_redrawn,
-            self._ws,
-            self._cfg,
-            self._vp,
-            float(M_b),
-            has_y,
-            y0,
-            y1,
-        )
+        status = ukf_step(*self.kernel_arrays, float(M_b), has_y, y0, y1)
         if status != OK:
             self.raise_for(status, M_b, y)
         return self._x
