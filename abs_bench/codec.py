@@ -260,7 +260,7 @@ def _compile_pack(layout: FastLayout) -> Callable[[Sequence[Any]], bytearray | N
     loop ran, with that field's constants bound by name and the branches of other kinds left
     out, so the arithmetic is the same; ``tests/test_fastcodec.py`` proves it against cantools.
     """
-    env: dict[str, Any] = {"_LINEAR": _LINEAR}
+    env: dict[str, Any] = {}
     body = []
     for i, f in enumerate(layout.fields):
         env.update({f"lo{i}": f.minimum, f"hi{i}": f.maximum, f"to_raw{i}": f.to_raw})
@@ -504,9 +504,8 @@ class Codec:
             except Exception as e:
                 raise FrameDecodeError(f"{spec.name}: cannot decode {data.hex()}: {e}") from e
         crc_ok = None
-        base = spec.data_id_base
-        if base is not None:  # crc_of, inlined: this runs for every received frame
-            crc_ok = payload[0] == spec.crc_function(payload, (base + (payload[1] & 0x0F)) % 256)
+        if spec.data_id_base is not None:
+            crc_ok = payload[0] == spec.crc_of(payload)
         counter = None if spec.counter_signal is None else int(signals[spec.counter_signal])
         # tuple.__new__ is Decoded(...) without the NamedTuple's Python-level __new__
         return _new_tuple(Decoded, (spec, signals, counter, crc_ok, float(timestamp)))
@@ -524,7 +523,7 @@ class Packer:
     counter)`` (``tests/test_fastcodec.py``).
     """
 
-    __slots__ = ("_codec", "_spec", "_names", "_layout", "_counted", "_crc_base")
+    __slots__ = ("_codec", "_spec", "_names", "_layout", "_counted", "_sealed")
 
     def __init__(self, codec: Codec, name: str, names: Sequence[str]) -> None:
         spec = codec.spec(name)
@@ -539,7 +538,7 @@ class Packer:
         layout = spec.layout
         self._layout = None if layout is None else layout.reordered(self._names + counter)
         self._counted = spec.counter_signal is not None
-        self._crc_base = spec.data_id_base  # None: not E2E protected
+        self._sealed = spec.data_id_base is not None
 
     def frame(self, values: tuple[Any, ...], counter: int = 0) -> can.Message:
         """The frame of ``values`` (in ``names`` order) with alive counter ``counter % 16``."""
@@ -554,9 +553,8 @@ class Packer:
                 self._spec.name, dict(zip(self._names, values, strict=True)), counter
             )
         spec = self._spec
-        base = self._crc_base
-        if base is not None:  # crc_of, inlined
-            data[0] = spec.crc_function(data, (base + (data[1] & 0x0F)) % 256)
+        if self._sealed:
+            data[0] = spec.crc_of(data)
         return can.Message(
             arbitration_id=spec.frame_id, is_extended_id=spec.is_extended_id, data=data
         )

@@ -303,9 +303,10 @@ class MessageSupervisor:
         return False
 
     def _expire(self, now: float) -> None:
+        """Enter the timeout: the callers found silence longer than the limit, not yet timed
+        out (their test is inline, so the 1 kHz path makes no call while nothing expires)."""
         t_ref = self._t_ref
-        if self._timed_out or t_ref is None or now - t_ref <= self._limit:
-            return
+        assert t_ref is not None
         self._timed_out = True
         self._resync = True
         self._unreported += 1

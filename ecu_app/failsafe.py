@@ -18,15 +18,19 @@ this module holds the rules, with no bus and no clock.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from typing import Any
 
 from abs_bench.params import ObserverParams
 from abs_bench.protocol import BrakeStatus
+from abs_bench.supervision import E2EState, MessageSupervisor
 
 from .core import CycleOutput, EcuCore
 
 #: A fail-safe cause: the status it sends and the reason it records.
 Blocked = tuple[BrakeStatus, str]
+_VALID = E2EState.VALID
+_DRIVER_BRAKE = BrakeStatus.DRIVER_BRAKE
 
 
 def rolling_omega(op: ObserverParams) -> float:
@@ -56,14 +60,13 @@ class FailSafe:
         self.good_run = 0
         self.events: list[dict[str, Any]] = []
 
-    def update(
-        self,
-        t: float,
-        timed_out: list[str],
-        invalid: list[Any],
-        blocked: Blocked | None,
-    ) -> None:
-        """One cycle's verdict: enter (or switch) fail-safe on trouble, else count to recovery."""
+    def update(self, t: float, sups: Sequence[MessageSupervisor], blocked: Blocked | None) -> None:
+        """One cycle's verdict on the supervised inputs ``sups`` and the observer (``blocked``):
+        enter (or switch) fail-safe on trouble, else count to recovery."""
+        if blocked is None and self.mode is _DRIVER_BRAKE and _all_valid(sups):
+            return  # the 1 kHz steady state: nothing changes, and no lists are built
+        timed_out = [s.name for s in sups if s.timed_out]
+        invalid = [s for s in sups if s.state is not _VALID]
         if timed_out or invalid or blocked is not None:
             if timed_out:
                 kind, reason = BrakeStatus.FAILSAFE_TIMEOUT, f"{', '.join(timed_out)} timed out"
@@ -104,7 +107,15 @@ class FailSafe:
         self.good_run = 0
 
 
-def _invalid_reason(sups: list[Any]) -> str:
+def _all_valid(sups: Sequence[MessageSupervisor]) -> bool:
+    """Every input VALID, so none timed out either (a timeout invalidates)."""
+    for s in sups:  # noqa: SIM110 - all() of a generator costs twice this, per cycle
+        if s.state is not _VALID:
+            return False
+    return True
+
+
+def _invalid_reason(sups: list[MessageSupervisor]) -> str:
     parts = []
     for s in sups:
         last = s.last.outcome.value if s.last is not None else "no frame yet"

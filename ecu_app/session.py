@@ -45,7 +45,6 @@ from abs_bench.protocol import (
 )
 from abs_bench.supervision import (
     DEFAULT_TIMEOUT_FACTOR,
-    E2EState,
     MessageSupervisor,
     Supervisor,
 )
@@ -78,7 +77,6 @@ RX_KINDS = (
 # Enum members read once: ``EcuStatusState.IDLE`` is a Python-level lookup, run per frame here.
 _IDLE, _RUNNING = EcuStatusState.IDLE, EcuStatusState.RUNNING
 _DRIVER_BRAKE = BrakeStatus.DRIVER_BRAKE
-_VALID = E2EState.VALID
 
 
 class _Input(NamedTuple):
@@ -457,28 +455,13 @@ class EcuSession:
             core.k = p.step  # keep the ECU's manoeuvre clock on the plant's cycles
         if blocked is None and (not core.started or self._oracle):
             blocked = observer_blocked(core, self.truth, v, have_y, self.omega_rolling)
-        fs = self.failsafe
-        # all valid (so none timed out: a timeout invalidates) while no fail-safe is on: the
-        # update would change nothing, so the 1 kHz steady state skips building its lists
-        if not (blocked is None and fs.mode is _DRIVER_BRAKE and self._all_valid()):
-            fs.update(
-                t,
-                [s.name for s in sups if s.timed_out],  # timed out
-                [s for s in sups if s.state is not _VALID],  # invalid
-                blocked,
-            )
+        self.failsafe.update(t, sups, blocked)
         out = self._decide(t, v, have_y, blocked)
         self.cycles += 1
         self.coasted += out.coasting
         frames = self._encode(p, out)
         self.compute.add(time.perf_counter() - t_start)
         return frames
-
-    def _all_valid(self) -> bool:
-        for s in self._sups:  # noqa: SIM110 - all() of a generator costs twice this, per cycle
-            if s.state is not _VALID:
-                return False
-        return True
 
     def _coast_gap(self, step: int) -> Blocked | None:
         """Coast the cycles between the last one run and ``step`` that got no frames at all.
@@ -517,7 +500,7 @@ class EcuSession:
             if fault is None:
                 out = self.last_out
             else:
-                self.failsafe.update(t, [], [], fault)
+                self.failsafe.update(t, (), fault)
         if out is None:
             out = pass_through(self.core, self.last_out, v.get("omega") if have_y else None)
         return out
