@@ -59,6 +59,10 @@ def test_a_plant_against_two_ecus_names_the_second(tmp_path):
     assert f"announced strategy {first}; the second ECU strategy {second}" in msg, msg
     conflicts = summary["timing"]["plant"]["bus_conflicts"]
     assert conflicts["ecu_strategies_seen"].keys() == {"ukf", "locked"}
-    assert summary["cycles"] < 100  # stopped within a few cycles, not after the whole stop
+    # Stopped early, not after the whole stop (about 2900 cycles). Not "within a few cycles":
+    # the three ECUs' threads share one GIL here, and while the second ECU's answers lag the
+    # first's by more than SAME_CYCLE plant cycles they look like one late ECU and do not count
+    # (CI once saw 109 cycles); its third EcuStatus frame ends the run by cycle ~300 anyway.
+    assert summary["cycles"] < 1000
     # both ECUs got the plant's Aborted and closed the run; the run's ECU went on serving it
     assert [e.session.last_outcome for e in ecus] == ["aborted by the plant"] * 2
