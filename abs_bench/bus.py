@@ -20,7 +20,7 @@ import os
 import socket
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
 import can
 
@@ -415,7 +415,12 @@ def recv_frame(bus: can.BusABC, resolved: ResolvedBus, timeout: float) -> can.Me
     try:
         return bus.recv(timeout=timeout)
     except (can.CanError, OSError) as e:
-        raise BusError(
-            f"receive failed on {resolved.interface} {resolved.channel}: {e} "
-            "(adapter unplugged or bus-off?)"
-        ) from e
+        recv_frame_failed(resolved, e)
+
+
+def recv_frame_failed(resolved: ResolvedBus, e: BaseException) -> NoReturn:
+    """The BusError a failed receive becomes, whichever path received."""
+    raise BusError(
+        f"receive failed on {resolved.interface} {resolved.channel}: {e} "
+        "(adapter unplugged or bus-off?)"
+    ) from e

@@ -16,11 +16,12 @@ from typing import Any
 
 import can
 
-from .bus import ResolvedBus, recv_frame, send_frame
+from .bus import ResolvedBus, recv_frame, recv_frame_failed, send_frame
 from .codec import Codec
 from .faults import FaultInjector
 from .timing import BusLoadMeter
 from .trace import TraceRecorder
+from .udp_edge import ECHO, UdpReceiver
 
 #: An echo is queued within microseconds, but a stalled process (a loaded host) reads it late:
 #: only a frame sent longer ago than this is taken as never echoed.
@@ -71,6 +72,8 @@ class Port:
             resolved.kwargs.get("receive_own_messages")
         )
         self._unechoed: dict[tuple[int, bytes], deque[float]] = {}
+        # udp_multicast: echoes are told from the unpacked datagram, before a Message is built
+        self._udp = UdpReceiver.of(bus) if self._loops_back else None
         self.foreign_own_ids = 0
         self._pruned_at = 0.0
 
@@ -118,25 +121,32 @@ class Port:
     def recv(self, timeout: float) -> can.Message | None:
         """The next frame from another node (error frames included), or None on timeout.
 
-        Own echoes are dropped here, counted, and the time they cost is summed (from the
-        receive call's return: python-can has already unpacked the datagram into a Message
-        before its ID can be seen, which is the part that cannot be cut from here);
-        ``timeout`` bounds the whole call.
+        Own echoes are dropped here, counted, and the time they cost is summed. On
+        ``udp_multicast`` (:mod:`abs_bench.udp_edge`) an echo is told from the unpacked
+        datagram; elsewhere from the Message ``bus.recv`` built. ``timeout`` bounds the whole call.
         """
         clock = time.perf_counter
         deadline = clock() + timeout
         own = self.own_ids
+        udp, raw_echo = self._udp, self._is_raw_echo
         while True:
             t_call = clock()
-            msg = recv_frame(self.bus, self.resolved, timeout)
-            if msg is None:
-                return None
-            if msg.is_error_frame:
-                self.error_frames += 1
-                if self.trace is not None:
-                    self.trace.log(msg)
-                return msg
-            if msg.arbitration_id in own and self._is_echo(msg):
+            if udp is not None:
+                try:
+                    got = udp.recv(timeout, raw_echo)
+                except (can.CanError, OSError) as e:
+                    recv_frame_failed(self.resolved, e)
+                echo = got is ECHO
+                msg = None if echo else got
+            else:
+                msg = recv_frame(self.bus, self.resolved, timeout)
+                echo = (
+                    msg is not None
+                    and not msg.is_error_frame
+                    and msg.arbitration_id in own
+                    and self._is_echo(msg)
+                )
+            if echo:
                 now = clock()
                 self.own_echoes += 1
                 if timeout == 0.0:  # a blocking call may have waited for it: not a cost
@@ -144,6 +154,13 @@ class Port:
                     self._echo_polls += 1
                 timeout = max(0.0, deadline - now)
                 continue
+            if msg is None:
+                return None
+            if msg.is_error_frame:
+                self.error_frames += 1
+                if self.trace is not None:
+                    self.trace.log(msg)
+                return msg
             if msg.arbitration_id in own:
                 self.foreign_own_ids += 1  # another node sends our messages: the session decides
             self.received += 1
@@ -157,7 +174,13 @@ class Port:
         """A frame we sent (same ID and payload, within ``ECHO_WINDOW_S``) coming back."""
         if not self._loops_back:
             return False
-        key = (msg.arbitration_id, bytes(msg.data))
+        return self._is_raw_echo(msg.arbitration_id, bytes(msg.data))
+
+    def _is_raw_echo(self, frame_id: int, data: bytes) -> bool:
+        """:meth:`_is_echo` on a datagram's ID and payload, before a Message exists."""
+        if frame_id not in self.own_ids:
+            return False
+        key = (frame_id, data)
         q = self._unechoed.get(key)
         now = time.perf_counter()
         while q and now - q[0] > ECHO_WINDOW_S:

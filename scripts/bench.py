@@ -34,6 +34,7 @@ import json
 import os
 import platform
 import random
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -558,11 +559,13 @@ def ecu_ready_after_start(sched: list[str]) -> dict[str, Any]:
     return {"ready_after_start_s": None if ready_s is None else round(ready_s, 3)}
 
 
-def own_echo_cost(n: int = 2000) -> dict[str, Any]:
+def own_echo_cost(n: int = 2000, edge: bool = True) -> dict[str, Any]:
     """Receiving and dropping one's own frame on udp_multicast (Port.recv), in process.
 
     The frames are sent first and then received with non-blocking calls, so the time is the
-    receive path alone: select, recvmsg, python-can's unpack into a Message, the ID check.
+    receive path alone. ``edge``: the port's own receive (``abs_bench.udp_edge``: the echo is
+    told from the unpacked datagram); otherwise python-can's ``bus.recv`` (select, recvmsg,
+    unpack into a checked Message), then the ID and payload check.
     """
     port = _port()
     resolved = resolve(
@@ -572,6 +575,8 @@ def own_echo_cost(n: int = 2000) -> dict[str, Any]:
     bus = open_bus(resolved)
     try:
         p = Port(bus, resolved, codec, "Plant")
+        if not edge:
+            p._udp = None  # noqa: SLF001 - the path a bus without the edge takes
         ws = codec.encode(dbc.WHEEL_SPEED, {"WheelSpeed_Omega": 90.0}, counter=0)
         got = 0
         for _ in range(n // 100):
@@ -583,7 +588,24 @@ def own_echo_cost(n: int = 2000) -> dict[str, Any]:
         rep = p.echo_report()
     finally:
         bus.shutdown()
-    return {**rep, "other_frames": got}
+    return {**rep, "other_frames": got, "path": "port edge" if edge else "python-can bus.recv"}
+
+
+def own_echo_costs(rounds: int = 3) -> dict[str, Any]:
+    """Both receive paths, alternated in this run; the medians of their per-echo means."""
+    runs: dict[str, list[dict[str, Any]]] = {"edge": [], "bus_recv": []}
+    for _ in range(rounds):
+        runs["edge"].append(own_echo_cost(edge=True))
+        runs["bus_recv"].append(own_echo_cost(edge=False))
+    med = {k: statistics.median(r["mean_us"] for r in v) for k, v in runs.items()}
+    return {
+        "own_echoes_each": runs["edge"][-1]["own_echoes"],
+        "mean_us": round(med["edge"], 2),
+        "bus_recv_mean_us": round(med["bus_recv"], 2),
+        "ratio": round(med["bus_recv"] / med["edge"], 2) if med["edge"] else None,
+        "rounds": rounds,
+        "runs": runs,
+    }
 
 
 def machine() -> dict[str, Any]:
@@ -674,7 +696,7 @@ def main() -> int:
     print("bench: UKF step vs filterpy ...", file=sys.stderr)
     res["ukf_step"] = ukf_vs_filterpy(min(a.cycles, 2000))
     print("bench: own echo cost, ECU ready after start ...", file=sys.stderr)
-    res["own_echo"] = own_echo_cost()
+    res["own_echo"] = own_echo_costs()
     res["ecu_start"] = ecu_ready_after_start(prio)
     if a.platform_s > 0:
         print("bench: the platform alone (sleep and spin probes) ...", file=sys.stderr)

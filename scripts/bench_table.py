@@ -144,6 +144,16 @@ def rows(b: dict[str, Any]) -> list[Row]:
         lambda: f"{fmin:.1f}× / {fmed:.1f}×",
         lambda: fmin >= 5,
     )
+    e_edge, e_lib = get(b, "own_echo.mean_us"), get(b, "own_echo.bus_recv_mean_us")
+    out.append(
+        (
+            "a dropped own echo on udp_multicast: the port's receive / through python-can's "
+            "bus.recv (same run)",
+            "—",
+            f"{e_edge:.1f} / {e_lib:.1f} µs" if _all(e_edge, e_lib) else "not measured",
+            None,
+        )
+    )
     cold, warm = get(b, "compile.cold.warm_up_s"), get(b, "compile.warm.warm_up_s")
     out.append(
         (

@@ -589,6 +589,14 @@ def test_bench_table_quotes_the_json_and_never_invents_a_figure() -> None:
         True,
     )
     assert next(v for k, v in got.items() if k.startswith("ECU ready")) == ("not measured", None)
+    assert next(v for k, v in got.items() if k.startswith("a dropped own echo")) == (
+        "not measured",
+        None,
+    )
+    b["own_echo"] = {"mean_us": 4.04, "bus_recv_mean_us": 9.96}
+    echo = next(m for f, _, m, _ in bt.rows(b) if f.startswith("a dropped own echo"))
+    assert echo == "4.0 / 10.0 µs"
+    del b["own_echo"]
     md = bt.markdown(b)
     assert "CPU X" in md and "0.10, 0.20, 0.30" in md and "| **no** |" in md
     assert next(v for k, v in got.items() if k.startswith("the platform alone")) == (
