@@ -85,6 +85,10 @@ class RealtimePolicy:
     rt_priority: int | None = None
     gc_freeze: bool = True
     wait: str = "auto"
+    #: ``SCHED_BATCH`` (``--sched-batch``): a frame that wakes this process does not preempt
+    #: the sender. For an ECU on the plant's core: the plant sends the whole cycle and yields,
+    #: instead of losing the core to the ECU between its two sensor frames.
+    batch: bool = False
 
     def __post_init__(self) -> None:
         if self.cpu is not None and self.cpu < 0:
@@ -93,6 +97,10 @@ class RealtimePolicy:
             raise ConfigError(f"--rt-priority must be 1..99 (SCHED_FIFO), not {self.rt_priority}")
         if self.wait not in WAITS:
             raise ConfigError(f"--wait must be one of {', '.join(WAITS)}, not {self.wait!r}")
+        if self.batch and self.rt_priority is not None:
+            raise ConfigError(
+                "--sched-batch and --rt-priority ask for two scheduling classes: choose one"
+            )
 
     def spins(self, lockstep: bool) -> bool:
         """Whether the node spins (see :data:`WAITS`) in this mode."""
@@ -198,6 +206,7 @@ class Applied:
             os.SCHED_OTHER: "SCHED_OTHER",
             os.SCHED_FIFO: "SCHED_FIFO",
             os.SCHED_RR: "SCHED_RR",
+            os.SCHED_BATCH: "SCHED_BATCH",
         }
         return {
             "policy": names.get(pol, str(pol)),
@@ -214,6 +223,7 @@ class Applied:
                 "cpu": self.policy.cpu,
                 "rt_priority": self.policy.rt_priority,
                 "wait": self.policy.wait,
+                "batch": self.policy.batch,
             },
             "refused": list(self.refused),
         }
@@ -281,6 +291,13 @@ def apply_policy(policy: RealtimePolicy, realtime: bool = True) -> Applied:
             out.mlocked = True
         except OSError as e:
             out.refused.append(f"mlockall ({e.strerror or e})")
+    if policy.batch:
+        before_b = (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority)
+        try:  # any user may lower their own class; a sandbox may still refuse
+            os.sched_setscheduler(0, os.SCHED_BATCH, os.sched_param(0))
+            out._sched = before_b
+        except OSError as e:
+            out.refused.append(f"SCHED_BATCH ({e.strerror or e})")
     return out
 
 

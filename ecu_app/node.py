@@ -145,7 +145,7 @@ class EcuNode:
         self.process = applied.report()
         # polling ahead of the frames pays under SCHED_FIFO; under the normal scheduler the
         # CPU it burns costs the process its wake-up preference on a busy machine
-        self._poll_ahead = self.process["policy"] != "SCHED_OTHER"
+        self._poll_ahead = self.process["policy"] in ("SCHED_FIFO", "SCHED_RR")
         self.process["polls_ahead_of_frames"] = self._poll_ahead
         try:
             with realtime.gc_quiet(self.policy.gc_freeze):

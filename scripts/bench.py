@@ -42,6 +42,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+import can
 import numpy as np
 from filterpy.kalman import JulierSigmaPoints, UnscentedKalmanFilter
 
@@ -53,6 +54,7 @@ from abs_bench.params import ObserverParams
 from abs_bench.port import Port
 from abs_bench.protocol import BenchState, EcuStatusState
 from abs_bench.scenario import BUILTIN
+from abs_bench.trace import TraceReader
 from ecu_app import ukf as ukf_mod
 from ecu_app.core import CycleInput
 from ecu_app.cycle import OutputPackers, make_core, quantisation_var
@@ -266,6 +268,14 @@ def schedules(rt_priority: int | None) -> dict[str, list[str]]:
     prio = [] if rt_priority is None else ["--rt-priority", str(rt_priority)]
     return {
         "one_core_spin": ["--cpu", f"{cores[0]},{cores[0]}", "--wait", "spin"],
+        # the same, with the ECU under the normal scheduler: what SCHED_BATCH changes
+        "one_core_spin_ecu_other": [
+            "--cpu",
+            f"{cores[0]},{cores[0]}",
+            "--wait",
+            "spin",
+            "--no-sched-batch",
+        ],
         "two_cores_sleep": ["--wait", "sleep", *prio],
     }
 
@@ -388,7 +398,37 @@ def sil(mode: str, scenario: str, extra: list[str]) -> dict[str, Any]:
     p = subprocess.run(cmd, capture_output=True, text=True)
     if not (out / "summary.json").exists():
         raise SystemExit(f"bench: sil failed ({p.returncode}): {p.stderr.strip()[-500:]}")
-    return dict(json.loads((out / "summary.json").read_text()))
+    s = dict(json.loads((out / "summary.json").read_text()))
+    s["bench_run_dir"] = str(out)
+    return s
+
+
+def sensor_pair_gaps(trace: Path) -> dict[str, Any]:
+    """Per cycle, how far apart the plant stamped its two sensor frames (trace send stamps).
+
+    Sending one frame takes microseconds; more means the process woken by the first frame
+    (the ECU, on a shared core) took the core before the second went out.
+    """
+    codec = Codec()
+    ids = {codec.spec(dbc.WHEEL_SPEED).frame_id, codec.spec(dbc.LONG_ACCEL).frame_id}
+    gaps: list[float] = []
+    first: can.Message | None = None
+    for m in TraceReader(trace, codec):
+        if m.is_rx or m.arbitration_id not in ids:
+            continue
+        if first is None or first.arbitration_id == m.arbitration_id:
+            first = m  # a cycle's first frame (or a lone one: start again)
+            continue
+        gaps.append(1e6 * (m.timestamp - first.timestamp))
+        first = None
+    if not gaps:
+        return {"count": 0}
+    a = np.asarray(gaps)
+    return {
+        "count": len(gaps),
+        **{f"p{q}_us": round(float(np.percentile(a, q)), 1) for q in (50, 90, 99)},
+        "share_over_50us": round(float(np.mean(a > 50.0)), 4),
+    }
 
 
 def _lat(d: dict[str, Any] | None) -> dict[str, Any]:
@@ -420,6 +460,9 @@ def run_facts(s: dict[str, Any]) -> dict[str, Any]:
         "plant_process": t["plant"].get("process"),
         "ecu_process": ecu.get("process"),
         "own_echo": {"plant": t["plant"].get("own_echo"), "ecu": ecu.get("own_echo")},
+        "sensor_pair_gap_us": sensor_pair_gaps(Path(s["bench_run_dir"]) / "trace.log")
+        if "bench_run_dir" in s
+        else None,
     }
 
 
@@ -446,12 +489,12 @@ def soak(realtime_s: float, sched: list[str]) -> dict[str, Any]:
     cycles = sum(r["cycles"] for r in runs)
     lm = sum(r["late"] + r["missing"] for r in runs)
 
-    def wmean(key: str, q: str) -> float | None:
-        xs = [(r[key][q], r["cycles"]) for r in runs if r[key].get(q) is not None]
-        return round(sum(x * n for x, n in xs) / sum(n for _, n in xs), 1) if xs else None
+    def wmean(key: str, q: str, nd: int = 1) -> float | None:
+        xs = [(r[key][q], r["cycles"]) for r in runs if (r[key] or {}).get(q) is not None]
+        return round(sum(x * n for x, n in xs) / sum(n for _, n in xs), nd) if xs else None
 
     def worst(key: str, q: str) -> float | None:
-        xs = [r[key][q] for r in runs if r[key].get(q) is not None]
+        xs = [r[key][q] for r in runs if (r[key] or {}).get(q) is not None]
         return round(max(xs), 1) if xs else None
 
     return {
@@ -469,6 +512,8 @@ def soak(realtime_s: float, sched: list[str]) -> dict[str, Any]:
         "rtt_p99_us_worst": worst("rtt_us", "p99_us"),
         "ecu_compute_p50_us_weighted": wmean("ecu_compute_us", "p50_us"),
         "ecu_compute_p99_us_worst": worst("ecu_compute_us", "p99_us"),
+        "sensor_pair_gap_p90_us_weighted": wmean("sensor_pair_gap_us", "p90_us"),
+        "sensor_pair_gap_share_over_50us": wmean("sensor_pair_gap_us", "share_over_50us", 4),
         "per_run": runs,
     }
 
@@ -663,7 +708,7 @@ def main() -> int:
     )
     ap.add_argument(
         "--schedules",
-        default="one_core_spin,two_cores_sleep",
+        default="one_core_spin,one_core_spin_ecu_other,two_cores_sleep",
         help="real-time arrangements to soak, the first one also for the six scenarios",
     )
     ap.add_argument("--platform-s", type=float, default=10.0, help="per platform probe")

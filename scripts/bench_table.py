@@ -38,6 +38,8 @@ def _all(*xs: Any) -> bool:
 
 _SCHEDULE_LABEL = {
     "one_core_spin": "plant and ECU on one core, the plant spinning (--cpu C,C --wait spin)",
+    "one_core_spin_ecu_other": "the same, with the ECU under the normal scheduler "
+    "(--no-sched-batch)",
     "two_cores_sleep": "one core each, sleeping until each deadline (--wait sleep, SCHED_FIFO)",
 }
 
@@ -114,6 +116,17 @@ def rows(b: dict[str, Any]) -> list[Row]:
             f"; {sp['stalls_over_2ms']} / {sp2['stalls_over_2ms']} in {sp['seconds']:.0f} s"
             if _all(sl, sp, sp2)
             else "not measured",
+            None,
+        )
+    )
+    g_b = get(b, "realtime.sensor_pair_gap_share_over_50us")
+    g_o = get(b, "realtime_other_schedules.one_core_spin_ecu_other.sensor_pair_gap_share_over_50us")
+    out.append(
+        (
+            "one core: cycles whose second sensor frame went out > 50 µs after the first (the "
+            "ECU, woken by the first, took the core), ECU under SCHED_BATCH / normal scheduler",
+            "—",
+            f"{100 * g_b:.1f} % / {100 * g_o:.1f} %" if _all(g_b, g_o) else "not measured",
             None,
         )
     )

@@ -175,10 +175,22 @@ def test_sil_cpu_argument(monkeypatch: pytest.MonkeyPatch) -> None:
     assert realtime_pair(ns("1")) == (["--cpu", "1", *auto], ["--cpu", "0", *auto])
     prio = ["--rt-priority", "5"]
     assert realtime_pair(ns("none", 5)) == ([*prio, *auto], [*prio, *auto])
-    # one core for both: only the plant may spin, the ECU sleeps beside it
+    # one core for both: only the plant may spin, the ECU sleeps beside it, under SCHED_BATCH
     assert realtime_pair(ns("0,0", wait="spin")) == (
         ["--cpu", "0", "--wait", "spin"],
-        ["--cpu", "0", "--wait", "sleep"],
+        ["--cpu", "0", "--wait", "sleep", "--sched-batch"],
+    )
+    # asked for, or declined, in so many words
+    no_batch = argparse.Namespace(cpu="0,0", rt_priority=None, wait="spin", sched_batch=False)
+    assert "--sched-batch" not in realtime_pair(no_batch)[1]
+    batch = argparse.Namespace(cpu=None, rt_priority=None, wait="auto", sched_batch=True)
+    assert realtime_pair(batch)[1][-1] == "--sched-batch"
+    with pytest.raises(ConfigError, match="two scheduling classes"):
+        realtime_pair(argparse.Namespace(cpu=None, rt_priority=5, wait="auto", sched_batch=True))
+    # with a priority both are SCHED_FIFO, and an equal priority never preempts
+    assert realtime_pair(ns("0,0", 5)) == (
+        ["--cpu", "0", *prio, *auto],
+        ["--cpu", "0", *prio, "--wait", "sleep"],
     )
     # lockstep, auto: sil asks its ECU to spin (a standalone ECU never does on auto) ...
     assert realtime_pair(ns(None, mode="lockstep")) == (
@@ -187,7 +199,11 @@ def test_sil_cpu_argument(monkeypatch: pytest.MonkeyPatch) -> None:
     )
     # ... but not with a priority (a spinning SCHED_FIFO loop is throttled), nor on one core
     assert realtime_pair(ns(None, 5, mode="lockstep"))[1][-2:] == ["--wait", "auto"]
-    assert realtime_pair(ns("0,0", mode="lockstep"))[1][-2:] == ["--wait", "sleep"]
+    assert realtime_pair(ns("0,0", mode="lockstep"))[1][-3:] == [
+        "--wait",
+        "sleep",
+        "--sched-batch",
+    ]
     assert realtime_pair(ns("1,0", wait="sleep")) == (
         ["--cpu", "1", "--wait", "sleep"],
         ["--cpu", "0", "--wait", "sleep"],
@@ -220,7 +236,7 @@ def test_refused_policy_says_so_in_one_line_and_goes_on(monkeypatch: pytest.Monk
         assert "SCHED_FIFO 50" in line and "mlockall" in line and "core 0" in line
         assert rep["policy"] == "SCHED_OTHER" and rep["priority"] == 0
         assert rep["mlockall"] is False and rep["pinned"] is (before[1] == [0])
-        assert rep["requested"] == {"cpu": 0, "rt_priority": 50, "wait": "auto"}
+        assert rep["requested"] == {"cpu": 0, "rt_priority": 50, "wait": "auto", "batch": False}
         assert rep["refused"] == applied.refused
         assert rep["timer_slack_ns"] == realtime.TIMER_SLACK_NS  # needs no privilege
     finally:
@@ -246,6 +262,34 @@ def test_granted_policy_is_in_force_and_restored() -> None:
         applied.restore()
     assert os.sched_getscheduler(0) == os.SCHED_OTHER
     assert realtime.allowed_cpus() == cpus and sys.getswitchinterval() == switch
+
+
+def test_sched_batch_is_in_force_reported_and_restored(monkeypatch: pytest.MonkeyPatch) -> None:
+    """No privilege needed to lower one's own class; a refusal is one line, and the run goes on."""
+    before = os.sched_getscheduler(0)
+    applied = realtime.apply_policy(RealtimePolicy(batch=True))
+    try:
+        assert applied.refused == [] and os.sched_getscheduler(0) == os.SCHED_BATCH
+        rep = applied.report()
+        assert rep["policy"] == "SCHED_BATCH" and rep["priority"] == 0
+        assert rep["requested"]["batch"] is True
+    finally:
+        applied.restore()
+    assert os.sched_getscheduler(0) == before
+    with pytest.raises(ConfigError, match="two scheduling classes"):
+        RealtimePolicy(batch=True, rt_priority=5)
+
+    def refuse(*args: Any) -> None:
+        raise PermissionError(1, "Operation not permitted")
+
+    monkeypatch.setattr(os, "sched_setscheduler", refuse)
+    applied = realtime.apply_policy(RealtimePolicy(batch=True))
+    try:
+        line = applied.refused_line("ecu")
+        assert line is not None and "SCHED_BATCH (Operation not permitted)" in line
+        assert applied.report()["policy"] == "SCHED_OTHER"
+    finally:
+        applied.restore()
 
 
 def test_spinning_never_runs_under_sched_fifo() -> None:
@@ -520,7 +564,8 @@ def test_short_realtime_sil_has_verdict_and_scheduling_record(
 
 
 def test_realtime_sil_on_one_core_with_the_plant_spinning(tmp_path: Path, udp_port: int) -> None:
-    """``--cpu C,C --wait spin``: both on core C, the plant spins, the ECU sleeps beside it."""
+    """``--cpu C,C --wait spin``: both on core C, the plant spins, the ECU sleeps beside it
+    under SCHED_BATCH."""
     core = realtime.allowed_cpus()[0]
     bus = [
         "--interface",
@@ -548,6 +593,8 @@ def test_realtime_sil_on_one_core_with_the_plant_spinning(tmp_path: Path, udp_po
     assert plant["affinity"] == ecu["affinity"] == [core]
     assert plant["wait"] == "spin" and plant["requested"]["wait"] == "spin"
     assert ecu["wait"] == "sleep" and ecu["requested"]["wait"] == "sleep"
+    assert ecu["policy"] == "SCHED_BATCH" and ecu["requested"]["batch"] is True
+    assert plant["policy"] == "SCHED_OTHER" and plant["requested"]["batch"] is False
     assert s["cycles"] > 400 and s["realtime"] in ("held", "DEGRADED")
 
 
@@ -617,6 +664,16 @@ def test_bench_table_quotes_the_json_and_never_invents_a_figure() -> None:
     ]
     assert [ok for _, _, ok in soaks] == [True, False]  # each schedule judged on its own
     assert "one core, the plant spinning" in soaks[0][0] and "one core each" in soaks[1][0]
+    gap = next(m for f, _, m, _ in bt.rows(b) if f.startswith("one core: cycles whose"))
+    assert gap == "not measured"  # the normal-scheduler soak was not run
+    b["realtime"]["sensor_pair_gap_share_over_50us"] = 0.012
+    b["realtime_other_schedules"]["one_core_spin_ecu_other"] = {
+        **b["realtime"],
+        "sensor_pair_gap_share_over_50us": 0.15,
+    }
+    gap = next(m for f, _, m, _ in bt.rows(b) if f.startswith("one core: cycles whose"))
+    assert gap == "1.2 % / 15.0 %"
+    del b["realtime_other_schedules"]["one_core_spin_ecu_other"]
     plat = next(m for f, _, m, _ in bt.rows(b) if f.startswith("the platform alone"))
     assert plat == "0.20 % / 0.00 %; 0 / 36 in 10 s"
 
@@ -705,7 +762,7 @@ def test_lockstep_run_says_the_verdict_does_not_apply_and_records_its_scheduling
     )
     p = s["timing"]["plant"]["process"]
     assert p["policy"] == "SCHED_OTHER"
-    assert p["requested"] == {"cpu": None, "rt_priority": None, "wait": "auto"}
+    assert p["requested"] == {"cpu": None, "rt_priority": None, "wait": "auto", "batch": False}
     assert p["wait"] == "spin"  # auto: lockstep spins
     assert p["gc_enabled_in_loop"] is False and gc.isenabled()
     assert s["timing"]["plant"]["own_echo"]["own_echoes"] == 0  # virtual: no loop-back

@@ -231,8 +231,23 @@ def add_realtime_args(p: argparse.ArgumentParser, pair: bool = False) -> None:
             "cores when there are two or more; 'none' leaves both unpinned; one core for both, "
             "e.g. 0,0, suits --wait spin on a virtual machine)",
         )
+        g.add_argument(
+            "--sched-batch",
+            action=argparse.BooleanOptionalAction,
+            default=None,
+            help="run the ECU under SCHED_BATCH, so the plant's first sensor frame does not "
+            "hand it the core before the second is sent (default: when it shares the plant's "
+            "core and no --rt-priority is given)",
+        )
     else:
         g.add_argument("--cpu", type=int, metavar="N", help="pin this process to core N")
+        g.add_argument(
+            "--sched-batch",
+            action="store_true",
+            help="run under SCHED_BATCH (no root needed): a frame that wakes this process does "
+            "not preempt its sender; for an ECU sharing the plant's core (sil --cpu C,C "
+            "passes it to its ECU)",
+        )
     g.add_argument(
         "--rt-priority",
         type=int,
@@ -258,13 +273,20 @@ def add_realtime_args(p: argparse.ArgumentParser, pair: bool = False) -> None:
 def realtime_policy(a: argparse.Namespace) -> RealtimePolicy:
     """The policy of a plant or ECU command line (or the one ``sil`` handed down)."""
     check_cpu(a.cpu)
-    return RealtimePolicy(cpu=a.cpu, rt_priority=a.rt_priority, wait=a.wait)
+    return RealtimePolicy(
+        cpu=a.cpu,
+        rt_priority=a.rt_priority,
+        wait=a.wait,
+        batch=getattr(a, "sched_batch", False),
+    )
 
 
 def realtime_pair(a: argparse.Namespace) -> tuple[list[str], list[str]]:
     """sil's ``--cpu PLANT[,ECU]``, ``--rt-priority`` and ``--wait`` as the plant's and the
     ECU's arguments. On one shared core the ECU sleeps, and only the plant may spin: two
-    spinning processes on one core would take turns at the scheduler's pace."""
+    spinning processes on one core would take turns at the scheduler's pace. Without a
+    real-time priority the shared-core ECU also runs under ``SCHED_BATCH``, so the plant's first
+    sensor frame does not hand it the core before the second one is sent."""
     text = (a.cpu or "").strip().lower()
     if text == "none":
         cores: tuple[int | None, int | None] = (None, None)
@@ -292,4 +314,13 @@ def realtime_pair(a: argparse.Namespace) -> tuple[list[str], list[str]]:
         ([] if c is None else ["--cpu", str(c)]) + prio + ["--wait", w]
         for c, w in zip(cores, waits, strict=True)
     )
+    batch = getattr(a, "sched_batch", None)
+    if batch is None:
+        batch = shared and not prio
+    elif batch and prio:
+        raise ConfigError(
+            "--sched-batch and --rt-priority ask for two scheduling classes: choose one"
+        )
+    if batch:
+        ecu.append("--sched-batch")
     return plant, ecu
