@@ -5,7 +5,9 @@
     python scripts/bench_table.py docs/bench/bench.json      # the README's table
 
 Measured: the ECU and plant cycle in process (ours and with filterpy's UKF), kernel compile
-cold/warm, ECU ready after start (warm cache), the cost of a dropped own echo on udp_multicast,
+cold/warm, ECU ready after start (warm cache), the cost of a dropped own echo on udp_multicast
+(through the port's receive edge and through python-can's ``bus.recv``), ``abs-bench replay``
+of a lockstep recording (frames per CPU-second),
 real time vs lockstep stopping distance for the six scenarios (both modes over udp_multicast,
 which also gives lockstep as a multiple of real time), and the real-time soak: consecutive
 real-time stops from 50 m/s on ice (theta 4) until ``--realtime-s`` seconds have run.
@@ -550,6 +552,30 @@ def modes(scenarios: list[str], sched: list[str]) -> dict[str, Any]:
     }
 
 
+def replay_speed(scenario: str = "high_mu") -> dict[str, Any]:
+    """``abs-bench replay`` of a fresh lockstep recording: frames per CPU-second of the replay
+    itself (its report's own count and CPU time), and whether it reproduced every frame."""
+    s = sil("lockstep", scenario, [])
+    trace = Path(s["bench_run_dir"]) / "trace.log"
+    out = Path(tempfile.mkdtemp(prefix="abs-bench-replay-")) / "replay"
+    cmd = [sys.executable, "-m", "abs_bench.cli", "replay", str(trace), "--out", str(out)]
+    p = subprocess.run(cmd, capture_output=True, text=True)
+    if not (out / "report.json").exists():
+        raise SystemExit(f"bench: replay failed ({p.returncode}): {p.stderr.strip()[-500:]}")
+    r = json.loads((out / "report.json").read_text())
+    c = r["comparison"]
+    return {
+        "scenario": scenario,
+        "frames_read": r["frames_read"],
+        "replay_cpu_s": r["replay_cpu_s"],
+        "frames_per_cpu_s": r["frames_per_cpu_s"],
+        "frames_per_s": r["frames_per_s"],
+        "verdict": c.get("verdict"),
+        "identical_frames": c.get("identical_frames"),
+        "recorded_frames": sum((c.get("recorded_frames") or {}).values()),
+    }
+
+
 def ecu_ready_after_start(sched: list[str]) -> dict[str, Any]:
     """Wall time from starting ``python -m ecu_app`` to its ``Ready`` on ABS_EcuStatus.
 
@@ -749,6 +775,8 @@ def main() -> int:
     names = [x for x in a.scenarios.split(",") if x]
     if names:
         res["modes"] = modes(names, known[picked[0]])
+    print("bench: replay of a lockstep recording ...", file=sys.stderr)
+    res["replay"] = replay_speed()
     if a.realtime_s > 0:
         for i, name in enumerate(picked):
             print(f"bench: real-time soak for {a.realtime_s} s, {name} ...", file=sys.stderr)

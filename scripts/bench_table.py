@@ -167,6 +167,20 @@ def rows(b: dict[str, Any]) -> list[Row]:
             None,
         )
     )
+    fps, same, rec = (
+        get(b, "replay.frames_per_cpu_s"),
+        get(b, "replay.identical_frames"),
+        get(b, "replay.recorded_frames"),
+    )
+    out.append(
+        (
+            "abs-bench replay of a lockstep recording: frames per CPU-second, ECU frames "
+            "reproduced bit for bit",
+            "—",
+            f"{fps / 1000:.1f}k; {same} of {rec}" if _all(fps, same, rec) else "not measured",
+            None,
+        )
+    )
     cold, warm = get(b, "compile.cold.warm_up_s"), get(b, "compile.warm.warm_up_s")
     out.append(
         (

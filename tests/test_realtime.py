@@ -640,6 +640,12 @@ def test_bench_table_quotes_the_json_and_never_invents_a_figure() -> None:
         "not measured",
         None,
     )
+    replay = next(m for f, _, m, _ in bt.rows(b) if f.startswith("abs-bench replay"))
+    assert replay == "not measured"
+    b["replay"] = {"frames_per_cpu_s": 22123, "identical_frames": 9000, "recorded_frames": 9000}
+    replay = next(m for f, _, m, _ in bt.rows(b) if f.startswith("abs-bench replay"))
+    assert replay == "22.1k; 9000 of 9000"
+    del b["replay"]
     b["own_echo"] = {"mean_us": 4.04, "bus_recv_mean_us": 9.96}
     echo = next(m for f, _, m, _ in bt.rows(b) if f.startswith("a dropped own echo"))
     assert echo == "4.0 / 10.0 µs"

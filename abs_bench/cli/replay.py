@@ -54,6 +54,7 @@ def ecu_session_factory(timeout_factor: float = 3.0) -> SessionFactory:
     ) -> EcuSession:
         s = EcuSession(codec, strategy, timeout_factor)
         s.core.follow_torque(torque_source)
+        s.core.warm_up()  # as the node does before going ready: no compile in the timed feed
         return s
 
     return make
