@@ -516,6 +516,7 @@ def soak(realtime_s: float, sched: list[str]) -> dict[str, Any]:
         "ecu_compute_p99_us_worst": worst("ecu_compute_us", "p99_us"),
         "sensor_pair_gap_p90_us_weighted": wmean("sensor_pair_gap_us", "p90_us"),
         "sensor_pair_gap_share_over_50us": wmean("sensor_pair_gap_us", "share_over_50us", 4),
+        # the README's figure is the median of the runs' shares (bench_table.py, from per_run)
         "per_run": runs,
     }
 

@@ -44,6 +44,15 @@ _SCHEDULE_LABEL = {
 }
 
 
+def _median_run(runs: Any, key: str, q: str) -> float | None:
+    """The median over a soak's runs of ``run[key][q]`` (a stalled host spoils single runs)."""
+    xs = sorted(r[key][q] for r in runs or [] if (r.get(key) or {}).get(q) is not None)
+    if not xs:
+        return None
+    n = len(xs)
+    return float(xs[n // 2]) if n % 2 else (xs[n // 2 - 1] + xs[n // 2]) / 2
+
+
 def _soaks(b: dict[str, Any]) -> list[tuple[str, str]]:
     """The soak entries of the JSON: the headline one first, then the other schedules."""
     out = []
@@ -119,12 +128,17 @@ def rows(b: dict[str, Any]) -> list[Row]:
             None,
         )
     )
-    g_b = get(b, "realtime.sensor_pair_gap_share_over_50us")
-    g_o = get(b, "realtime_other_schedules.one_core_spin_ecu_other.sensor_pair_gap_share_over_50us")
+    g_b = _median_run(get(b, "realtime.per_run"), "sensor_pair_gap_us", "share_over_50us")
+    g_o = _median_run(
+        get(b, "realtime_other_schedules.one_core_spin_ecu_other.per_run"),
+        "sensor_pair_gap_us",
+        "share_over_50us",
+    )
     out.append(
         (
             "one core: cycles whose second sensor frame went out > 50 µs after the first (the "
-            "ECU, woken by the first, took the core), ECU under SCHED_BATCH / normal scheduler",
+            "ECU, woken by the first, took the core; median of the soak's runs), ECU under "
+            "SCHED_BATCH / normal scheduler",
             "—",
             f"{100 * g_b:.1f} % / {100 * g_o:.1f} %" if _all(g_b, g_o) else "not measured",
             None,

@@ -672,13 +672,18 @@ def test_bench_table_quotes_the_json_and_never_invents_a_figure() -> None:
     assert "one core, the plant spinning" in soaks[0][0] and "one core each" in soaks[1][0]
     gap = next(m for f, _, m, _ in bt.rows(b) if f.startswith("one core: cycles whose"))
     assert gap == "not measured"  # the normal-scheduler soak was not run
-    b["realtime"]["sensor_pair_gap_share_over_50us"] = 0.012
+
+    def runs(*shares: float) -> list[dict[str, Any]]:
+        return [{"sensor_pair_gap_us": {"share_over_50us": x}} for x in shares]
+
+    b["realtime"]["per_run"] = [*runs(0.5, 0.012, 0.010), {"sensor_pair_gap_us": None}]
     b["realtime_other_schedules"]["one_core_spin_ecu_other"] = {
         **b["realtime"],
-        "sensor_pair_gap_share_over_50us": 0.15,
+        "per_run": runs(0.15, 0.01, 0.2, 0.11),
     }
     gap = next(m for f, _, m, _ in bt.rows(b) if f.startswith("one core: cycles whose"))
-    assert gap == "1.2 % / 15.0 %"
+    assert gap == "1.2 % / 13.0 %"  # medians of the runs: one stalled run does not decide
+    del b["realtime"]["per_run"]
     del b["realtime_other_schedules"]["one_core_spin_ecu_other"]
     plat = next(m for f, _, m, _ in bt.rows(b) if f.startswith("the platform alone"))
     assert plat == "0.20 % / 0.00 %; 0 / 36 in 10 s"
