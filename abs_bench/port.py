@@ -213,6 +213,9 @@ class Port:
         mean = self.own_echo_s / n if n else None
         est = None if mean is None else mean * self.own_echoes
         return {
+            # which receive dropped them: the udp edge, or bus.recv (another interface, or a
+            # python-can whose udp backend the edge does not know)
+            "receive": "udp_edge" if self._udp is not None else "bus.recv",
             "own_echoes": self.own_echoes,
             "timed": n,
             "mean_us": None if mean is None else round(1e6 * mean, 2),

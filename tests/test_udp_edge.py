@@ -196,6 +196,7 @@ def test_the_port_drops_its_echoes_on_either_path(udp_port: int, monkeypatch, ed
         msg = port.recv(2.0)
         assert msg is not None and msg.arbitration_id == cmd
         assert port.own_echoes == 5 and port.received == 1
+        assert port.echo_report()["receive"] == ("udp_edge" if edge else "bus.recv")
         # our message's ID with a payload we never sent: another plant's frame, passed on
         other.send(can.Message(arbitration_id=ws, is_extended_id=False, data=b"\x09\x09\x09\x09"))
         foreign = port.recv(2.0)

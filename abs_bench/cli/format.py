@@ -137,6 +137,7 @@ def _process_rows(plant: dict[str, Any], ecu: dict[str, Any]) -> list[str]:
             lines.append(
                 f"  {who} own echoes dropped: {e.get('own_echoes')}"
                 + ("" if mean is None else f", {mean:.1f} us each ({e.get('timed')} timed)")
+                + (f", by {e['receive']}" if e.get("receive") else "")
             )
     return lines
 
