@@ -140,12 +140,7 @@ class Port:
                 msg = None if echo else got
             else:
                 msg = recv_frame(self.bus, self.resolved, timeout)
-                echo = (
-                    msg is not None
-                    and not msg.is_error_frame
-                    and msg.arbitration_id in own
-                    and self._is_echo(msg)
-                )
+                echo = msg is not None and not msg.is_error_frame and self._is_echo(msg)
             if echo:
                 now = clock()
                 self.own_echoes += 1

@@ -279,26 +279,26 @@ def apply_policy(policy: RealtimePolicy, realtime: bool = True) -> Applied:
                 f"SCHED_FIFO {policy.rt_priority} (not with --wait spin: the kernel throttles "
                 "a spinning SCHED_FIFO loop for 50 ms of every second)"
             )
-        else:
-            before_s = (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority)
-            try:
-                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(policy.rt_priority))
-                out._sched = before_s
-            except OSError as e:  # PermissionError for most users
-                out.refused.append(f"SCHED_FIFO {policy.rt_priority} ({e.strerror or e})")
+        else:  # PermissionError for most users
+            _set_class(out, os.SCHED_FIFO, policy.rt_priority, f"SCHED_FIFO {policy.rt_priority}")
         try:
             LIBC.mlockall()
             out.mlocked = True
         except OSError as e:
             out.refused.append(f"mlockall ({e.strerror or e})")
-    if policy.batch:
-        before_b = (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority)
-        try:  # any user may lower their own class; a sandbox may still refuse
-            os.sched_setscheduler(0, os.SCHED_BATCH, os.sched_param(0))
-            out._sched = before_b
-        except OSError as e:
-            out.refused.append(f"SCHED_BATCH ({e.strerror or e})")
+    if policy.batch:  # any user may lower their own class; a sandbox may still refuse
+        _set_class(out, os.SCHED_BATCH, 0, "SCHED_BATCH")
     return out
+
+
+def _set_class(out: Applied, sched: int, priority: int, label: str) -> None:
+    """Switch the process to scheduling class ``sched``, noting what to restore, or the refusal."""
+    before = (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority)
+    try:
+        os.sched_setscheduler(0, sched, os.sched_param(priority))
+        out._sched = before
+    except OSError as e:
+        out.refused.append(f"{label} ({e.strerror or e})")
 
 
 # ---------------------------------------------------------------------------- GC

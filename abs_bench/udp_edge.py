@@ -31,7 +31,9 @@ ECHO: Any = object()
 class UdpReceiver:
     """The receive half of one python-can ``UdpMulticastBus`` (use :meth:`of`)."""
 
-    def __init__(self, bus: can.BusABC, sock: socket.socket, max_buffer: int, anc: int) -> None:
+    def __init__(
+        self, bus: can.BusABC, sock: socket.socket, max_buffer: int, anc: int, ts_kind: int
+    ) -> None:
         import msgpack  # udp_multicast's own dependency: present whenever the bus opened
 
         self._unpackb = msgpack.unpackb
@@ -39,6 +41,7 @@ class UdpReceiver:
         self._sock = sock
         self._max_buffer = max_buffer
         self._anc = anc
+        self._ts_kind = ts_kind  # python-can's SO_TIMESTAMPNS (the socket module may lack it)
         self._fd = getattr(bus, "protocol", None) is can.CanProtocol.CAN_FD
 
     @classmethod
@@ -47,7 +50,8 @@ class UdpReceiver:
         filters; None for anything else, which then goes through ``bus.recv``."""
         try:
             from can.interfaces.udp_multicast import UdpMulticastBus
-        except ImportError:  # pragma: no cover - python-can always ships the backend
+            from can.interfaces.udp_multicast.bus import SO_TIMESTAMPNS
+        except ImportError:  # another python-can layout: bus.recv
             return None
         if type(bus) is not UdpMulticastBus or bus.filters is not None:
             return None
@@ -64,7 +68,7 @@ class UdpReceiver:
             or anc <= 0
         ):
             return None
-        return cls(bus, sock, max_buffer, anc)
+        return cls(bus, sock, max_buffer, anc, SO_TIMESTAMPNS)
 
     def recv(
         self, timeout: float, is_echo: Callable[[int, bytes], bool]
@@ -93,7 +97,7 @@ class UdpReceiver:
             fields = self._unpackb(raw, raw=False)
             if is_echo(fields["arbitration_id"], fields["data"]):
                 return ECHO
-            fields["timestamp"] = _stamp(anc)
+            fields["timestamp"] = _stamp(anc, self._ts_kind)
             msg = can.Message(check=True, **fields)
         except can.CanOperationError:
             raise
@@ -104,14 +108,14 @@ class UdpReceiver:
         return msg
 
 
-def _stamp(anc: list[tuple[int, int, bytes]]) -> float:
+def _stamp(anc: list[tuple[int, int, bytes]], ts_kind: int) -> float:
     """The kernel's ``SO_TIMESTAMPNS`` receive stamp, checked as python-can checks it."""
     if len(anc) != 1:
         raise can.CanOperationError(
             "Only requested a single extra field but got a different amount"
         )
     level, kind, data = anc[0]
-    if level != socket.SOL_SOCKET or kind != _SO_TIMESTAMPNS:
+    if level != socket.SOL_SOCKET or kind != ts_kind:
         raise can.CanOperationError("received control message type that was not requested")
     seconds, nanoseconds = struct.unpack("@ll", data)
     if nanoseconds >= 1_000_000_000:
@@ -119,6 +123,3 @@ def _stamp(anc: list[tuple[int, int, bytes]]) -> float:
             f"Timestamp nanoseconds field was out of range: {nanoseconds} not less than 1e9"
         )
     return seconds + nanoseconds * 1.0e-9
-
-
-_SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)

@@ -301,7 +301,9 @@ def realtime_pair(a: argparse.Namespace) -> tuple[list[str], list[str]]:
             raise ConfigError(f"--cpu {a.cpu!r}: expected PLANT[,ECU] core numbers or 'none'")
         cores = pair_cpus(*given)  # each one an allowed core
     wait = getattr(a, "wait", "auto")
-    RealtimePolicy(rt_priority=a.rt_priority, wait=wait)  # checked before any process starts
+    asked = getattr(a, "sched_batch", None)
+    # checked before any process starts
+    RealtimePolicy(rt_priority=a.rt_priority, wait=wait, batch=bool(asked))
     prio = [] if a.rt_priority is None else ["--rt-priority", str(a.rt_priority)]
     shared = cores[0] is not None and cores[0] == cores[1]
     ecu_wait = wait
@@ -314,13 +316,7 @@ def realtime_pair(a: argparse.Namespace) -> tuple[list[str], list[str]]:
         ([] if c is None else ["--cpu", str(c)]) + prio + ["--wait", w]
         for c, w in zip(cores, waits, strict=True)
     )
-    batch = getattr(a, "sched_batch", None)
-    if batch is None:
-        batch = shared and not prio
-    elif batch and prio:
-        raise ConfigError(
-            "--sched-batch and --rt-priority ask for two scheduling classes: choose one"
-        )
+    batch = (shared and not prio) if asked is None else asked  # default: shared core, no RT
     if batch:
         ecu.append("--sched-batch")
     return plant, ecu
